@@ -1,0 +1,11 @@
+"""mjx-hj: language-conditioned Hamilton-Jacobi safety filters on MuJoCo MJX.
+
+Importing the package appends the CPU fusion-emitter flag to ``XLA_FLAGS`` (see
+``mjx_hj._xla``) before jax is imported anywhere below it.
+"""
+
+from mjx_hj._xla import apply_cpu_flags as _apply_cpu_flags
+
+_apply_cpu_flags()
+
+__version__ = "0.1.0"
