@@ -4,8 +4,10 @@ Importing the package appends the CPU fusion-emitter flag to ``XLA_FLAGS`` (see
 ``mjx_hj._xla``) before jax is imported anywhere below it.
 """
 
+from mjx_hj._gl import choose_gl_backend as _choose_gl_backend
 from mjx_hj._xla import apply_cpu_flags as _apply_cpu_flags
 
 _apply_cpu_flags()
+_choose_gl_backend()
 
 __version__ = "0.1.0"

@@ -1,0 +1,213 @@
+"""``mjx-hj bench env``: simulation throughput of a task, with the hardware it ran on.
+
+    mjx-hj bench env --task safe_grab --batch 64 --steps 100 [--json]
+    mjx-hj bench env --task all --batch 4096 --steps 200 --json   # one JSON line per task
+
+It jits a vmapped ``reset`` and a ``lax.scan`` of ``--steps`` control steps driven by the
+env's scripted ``nominal_action`` (no auto-reset: finished episodes keep stepping, which
+costs the same). Compile time (ahead-of-time lower + compile of both functions) is reported
+apart from the run time, which is the second call of the compiled rollout (the first is a
+warm-up), timed to ``block_until_ready``. Physics steps are control steps times
+``env.physics_substeps`` (1 for envs without substeps, like the toy env).
+
+Peak memory is the process's peak host RSS (``resource.getrusage``) and, where the backend
+reports it (GPU), the device's peak bytes in use; both are process-wide maxima, so with
+``--task all`` later tasks report at least the earlier tasks' peaks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+import mjx_hj.envs as envs_lib
+from mjx_hj.envs.base import Env, State
+
+TOY_TASK = "toy"
+
+
+def registry_task_names() -> tuple[str, ...]:
+    """Names in the env registry (``mjx_hj.envs.TASK_NAMES`` or the keys of ``TASKS``)."""
+    for attribute in ("TASK_NAMES", "TASKS"):
+        names = getattr(envs_lib, attribute, None)
+        if names:
+            return tuple(names)  # a sequence of names, or a dict keyed by name
+    return ()
+
+
+def bench_task_names() -> tuple[str, ...]:
+    """What ``--task`` accepts besides ``all``: the registry's tasks and ``toy``."""
+    names = registry_task_names()
+    return names if TOY_TASK in names else names + (TOY_TASK,)
+
+
+def make_task(name: str) -> Env:
+    """The registry's env ``name`` (``mjx_hj.envs.make``); ``toy`` is the toy DriftingBoat."""
+    if name == TOY_TASK and name not in registry_task_names():
+        from mjx_hj.envs.toy import DriftingBoat
+
+        return DriftingBoat()
+    make = getattr(envs_lib, "make", None)
+    if make is None:
+        raise ValueError(
+            f"unknown task {name!r}: the task registry (mjx_hj.envs.make) is not built yet; "
+            f"accepted: {[TOY_TASK, 'all']}"
+        )
+    return make(name)  # the registry's ValueError lists its tasks
+
+
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (``platform.processor()`` elsewhere)."""
+    try:
+        with open("/proc/cpuinfo") as cpuinfo:
+            for line in cpuinfo:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def device_description() -> tuple[str, str]:
+    """(backend, device) where device is the accelerator kind or, on CPU, the CPU model."""
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        return "cpu", f"{cpu_model()} ({jax.device_count()} jax device, {_cpu_count()} cores)"
+    return device.platform, f"{device.device_kind} (x{jax.device_count()})"
+
+
+def _cpu_count() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def peak_memory() -> dict[str, float]:
+    """Peak host RSS (MB) and, where the backend reports it, peak device memory (MB)."""
+    rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # kilobytes on Linux
+    scale = 1.0 / 1024 / 1024 if sys.platform == "darwin" else 1.0 / 1024  # macOS: bytes
+    memory = {"peak_host_rss_mb": round(rss_kb * scale, 1)}
+    try:
+        stats = jax.devices()[0].memory_stats()
+    except (AttributeError, NotImplementedError, RuntimeError):
+        stats = None
+    if stats:
+        for key in ("peak_bytes_in_use", "bytes_limit"):
+            if key in stats:
+                memory[key.replace("bytes", "device_mb")] = round(stats[key] / 2**20, 1)
+    return memory
+
+
+def rollout_fn(env: Env, steps: int) -> Callable[[State], State]:
+    """A batched rollout of ``steps`` control steps under the env's nominal controller."""
+
+    def rollout(state: State) -> State:
+        def control_step(state: State, _: None) -> tuple[State, None]:
+            action = jax.vmap(env.nominal_action)(state)
+            return jax.vmap(env.step)(state, action), None
+
+        state, _ = jax.lax.scan(control_step, state, None, length=steps)
+        return state
+
+    return rollout
+
+
+def bench_env(env: Env, task: str, batch: int, steps: int, seed: int = 0) -> dict[str, Any]:
+    """Throughput figures of ``steps`` nominal control steps on ``batch`` copies of ``env``."""
+    if batch < 1 or steps < 1:
+        raise ValueError(f"--batch and --steps must be >= 1, got batch={batch} steps={steps}")
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+
+    start = time.perf_counter()
+    reset = jax.jit(jax.vmap(env.reset)).lower(keys).compile()
+    state = jax.block_until_ready(reset(keys))
+    rollout = jax.jit(rollout_fn(env, steps)).lower(state).compile()
+    compile_s = time.perf_counter() - start  # includes one reset run (tiny next to compiling)
+
+    start = time.perf_counter()
+    jax.block_until_ready(rollout(state))
+    first_run_s = time.perf_counter() - start
+    start = time.perf_counter()
+    final = jax.block_until_ready(rollout(state))
+    run_s = time.perf_counter() - start
+
+    substeps = int(getattr(env, "physics_substeps", 1))
+    control_steps = batch * steps
+    backend, device = device_description()
+    return {
+        "task": task,
+        "batch": batch,
+        "steps": steps,
+        "physics_substeps": substeps,
+        "control_steps_per_s": round(control_steps / run_s, 1),
+        "physics_steps_per_s": round(control_steps * substeps / run_s, 1),
+        "compile_s": round(compile_s, 3),
+        "first_run_s": round(first_run_s, 4),
+        "run_s": round(run_s, 4),
+        "finite": bool(jnp.all(jnp.isfinite(final.obs))),
+        **peak_memory(),
+        "backend": backend,
+        "device": device,
+        "jax": jax.__version__,
+    }
+
+
+def _print_human(result: dict[str, Any]) -> None:
+    print(f"bench env {result['task']}: batch {result['batch']} x {result['steps']} control steps "
+          f"({result['physics_substeps']} physics substeps each)")
+    print(f"  control steps/s  {result['control_steps_per_s']:,.0f}")
+    print(f"  physics steps/s  {result['physics_steps_per_s']:,.0f}")
+    print(f"  compile          {result['compile_s']:.2f} s   run {result['run_s']:.3f} s "
+          f"(first run {result['first_run_s']:.3f} s)")
+    memory = f"  peak memory      host RSS {result['peak_host_rss_mb']:,.0f} MB"
+    if "peak_device_mb_in_use" in result:
+        memory += f", device {result['peak_device_mb_in_use']:,.0f} MB"
+        if "device_mb_limit" in result:
+            memory += f" of {result['device_mb_limit']:,.0f} MB"
+    print(memory)
+    print(f"  backend          {result['backend']}: {result['device']}, jax {result['jax']}")
+    if not result["finite"]:
+        print("  WARNING: non-finite observations after the rollout")
+
+
+def run_bench_env(args: argparse.Namespace) -> int:
+    if args.task == "all":
+        tasks = registry_task_names() or (TOY_TASK,)
+    else:
+        tasks = (args.task,)
+    for task in tasks:
+        try:
+            env = make_task(task)
+        except ValueError as err:
+            print(f"mjx-hj bench env: {err}", file=sys.stderr)
+            return 2
+        result = bench_env(env, task, args.batch, args.steps, args.seed)
+        if args.json:
+            print(json.dumps(result), flush=True)
+        else:
+            _print_human(result)
+    return 0
+
+
+def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+    """Add ``bench env`` to the ``mjx-hj`` command (see ``mjx_hj.cli``)."""
+    del commands  # the envs room has no top-level command
+    parser = bench.add_parser("env", help="simulation throughput of a task (nominal controller)",
+                              description="Simulation throughput of a task under its "
+                              "nominal controller, with the hardware it ran on.")
+    parser.add_argument("--task", required=True,
+                        help=f"task name or 'all' (known now: {', '.join(bench_task_names())})")
+    parser.add_argument("--batch", type=int, default=64, help="parallel envs (vmap)")
+    parser.add_argument("--steps", type=int, default=100, help="control steps per env")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON object per task instead of text")
+    parser.set_defaults(func=run_bench_env)

@@ -1,0 +1,250 @@
+"""RGB images of MJX states: the agent view and the wrist view, with ``mujoco.Renderer``.
+
+MJX keeps the state in jax arrays; MuJoCo renders from a CPU ``mujoco.MjData``. Rendering
+copies the state that defines the pose of the scene (``qpos``, ``qvel``, ``act``,
+``mocap_pos``, ``mocap_quat``, ``time``) into one reused ``MjData``, runs ``mj_forward``
+and draws with a ``mujoco.Renderer`` cached per model and image size. The whole batch
+moves to the host in one transfer per field before the frames are drawn.
+
+The OpenGL backend is picked when ``mjx_hj`` is imported (``mjx_hj._gl``: EGL on an NVIDIA
+GPU host, OSMesa elsewhere; ``MUJOCO_GL`` overrides). Task scenes name their cameras
+``agentview`` (third person) and ``wristview`` (eye-in-hand, on the hand body).
+
+    renderer = StateRenderer()
+    image = renderer.render(env.mj_model, state.data, "agentview", 96, 128)  # uint8 [96,128,3]
+    frames = render_rollout(env.mj_model, states.data, "wristview")          # uint8 [T,H,W,3]
+"""
+
+from __future__ import annotations
+
+import atexit
+import weakref
+from typing import Any, NoReturn
+
+import mujoco
+import numpy as np
+
+AGENT_VIEW = "agentview"
+WRIST_VIEW = "wristview"
+
+# Fields of (mjx.)Data copied to the CPU MjData: together they fix every rendered pose.
+_STATE_FIELDS = ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "time")
+# The per-step leaf whose rank tells one state from a batch: qpos is [nq] or [N, nq].
+_RANK_FIELD = "qpos"
+# Shadow-map texture size. Under OSMesa (2-core CPU) the shadow pass dominates: a primitive
+# Panda scene took ~100-185 ms a frame with MuJoCo's default 4096, ~30-50 ms with 1024 (which
+# looks the same at <= 256 px) and ~5 ms with shadows off, at 128 and 224 px.
+SHADOW_SIZE = 1024
+
+
+def camera_names(model: mujoco.MjModel) -> list[str]:
+    """Names of the model's cameras, in id order."""
+    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) or f"<camera {i}>"
+            for i in range(model.ncam)]
+
+
+def camera_id(model: mujoco.MjModel, camera: str | int) -> int:
+    """The id of ``camera`` (a name, or an id with -1 meaning MuJoCo's free camera)."""
+    if isinstance(camera, (int, np.integer)):
+        if not -1 <= int(camera) < model.ncam:
+            raise ValueError(
+                f"camera id {int(camera)} is out of range [-1, {model.ncam}); the model's "
+                f"cameras are {camera_names(model)}"
+            )
+        return int(camera)
+    cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if cam < 0:
+        raise ValueError(
+            f"unknown camera {camera!r}; the model's cameras are {camera_names(model)}"
+        )
+    return cam
+
+
+def _host_state(data: Any, env_index: int | None = None) -> tuple[dict[str, np.ndarray], bool]:
+    """The rendering fields of ``data`` as numpy arrays, and whether they carry a leading axis.
+
+    ``data`` is an ``mjx.Data`` (single, or with a leading batch/time axis), a
+    ``mujoco.MjData``, or a sequence of single states. ``env_index`` picks one env out of
+    batched states: ``[T, N, ...]`` data, or a sequence of ``[N, ...]`` states. Only these
+    few fields move to the host (indexing every leaf of an mjx.Data eagerly is slow).
+    """
+    if isinstance(data, (list, tuple)):
+        if not data:
+            raise ValueError("got an empty sequence of states to render")
+        parts = [_host_state(d) for d in data]
+        if env_index is not None:
+            if not all(batched for _, batched in parts):
+                _raise_unbatched(env_index)
+            parts = [({k: v[env_index] for k, v in p.items()}, False) for p, _ in parts]
+        if any(batched for _, batched in parts):
+            raise ValueError("a sequence of states to render must hold single states, not "
+                             "batches (pass env_index to pick one env)")
+        return {k: np.stack([p[k] for p, _ in parts]) for k in parts[0][0]}, True
+    if not hasattr(data, _RANK_FIELD):
+        raise ValueError(
+            f"cannot render a {type(data).__name__}: expected mjx.Data, mujoco.MjData or a "
+            f"sequence of them (for an env State pass state.data)"
+        )
+    fields = {k: np.asarray(getattr(data, k)) for k in _STATE_FIELDS if hasattr(data, k)}
+    if env_index is not None:
+        if fields[_RANK_FIELD].ndim != 3:
+            _raise_unbatched(env_index)
+        fields = {k: v[:, env_index] for k, v in fields.items()}
+    qpos = fields[_RANK_FIELD]
+    if qpos.ndim not in (1, 2):
+        raise ValueError(
+            f"qpos has shape {qpos.shape}: expected [nq] (one state) or [N, nq] (a batch or a "
+            "rollout); for a [T, N, nq] batched rollout pass env_index"
+        )
+    return fields, qpos.ndim == 2
+
+
+def _raise_unbatched(env_index: int) -> NoReturn:
+    raise ValueError(f"env_index={env_index} given, but the states carry no batch axis")
+
+
+# Closed at exit: a mujoco.Renderer left to the interpreter's shutdown fails in its __del__.
+_live_renderers: weakref.WeakSet[StateRenderer] = weakref.WeakSet()
+
+
+@atexit.register
+def _close_live_renderers() -> None:
+    for renderer in list(_live_renderers):
+        renderer.close()
+
+
+class StateRenderer:
+    """Renders MJX (or MuJoCo) states to RGB arrays, caching renderers and scratch data.
+
+    One ``mujoco.Renderer`` (an OpenGL context) per (model, height, width) and one
+    ``MjData`` per model are kept for reuse; :meth:`close` frees them. A model's options
+    (``model.vis``, geom colours) are read when its renderer is made and on every frame.
+    """
+
+    def __init__(self, shadow_size: int | None = SHADOW_SIZE, shadows: bool = True) -> None:
+        """``shadow_size`` caps the model's shadow-map size (``None`` keeps the model's);
+        ``shadows=False`` skips the shadow pass (several times faster under OSMesa)."""
+        if shadow_size is not None and shadow_size <= 0:
+            raise ValueError(f"shadow_size must be positive or None, got {shadow_size}")
+        self.shadow_size = shadow_size
+        self.shadows = shadows
+        # Keyed by id(model); the model is kept beside its renderer so the id stays unique.
+        self._renderers: dict[tuple[int, int, int], tuple[mujoco.MjModel, mujoco.Renderer]] = {}
+        self._scratch: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
+        _live_renderers.add(self)
+
+    def _renderer(self, model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+        key = (id(model), height, width)
+        if key not in self._renderers:
+            if height <= 0 or width <= 0:
+                raise ValueError(f"image size must be positive, got height={height} width={width}")
+            # The GL context reads the shadow-map size when it is made: cap it just for then.
+            model_shadow_size = model.vis.quality.shadowsize
+            if self.shadow_size is not None:
+                model.vis.quality.shadowsize = min(model_shadow_size, self.shadow_size)
+            try:
+                renderer = mujoco.Renderer(model, height=height, width=width)
+            finally:
+                model.vis.quality.shadowsize = model_shadow_size
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
+            self._renderers[key] = (model, renderer)
+        return self._renderers[key][1]
+
+    def _mj_data(self, model: mujoco.MjModel) -> mujoco.MjData:
+        if id(model) not in self._scratch:
+            self._scratch[id(model)] = (model, mujoco.MjData(model))
+        return self._scratch[id(model)][1]
+
+    def render(
+        self,
+        model: mujoco.MjModel,
+        data_or_batch: Any,
+        camera: str | int = AGENT_VIEW,
+        height: int = 128,
+        width: int = 128,
+        env_index: int | None = None,
+    ) -> np.ndarray:
+        """RGB image(s) of ``data_or_batch`` seen from ``camera``.
+
+        Returns uint8 ``[height, width, 3]`` for one state, ``[N, height, width, 3]`` for an
+        mjx.Data with a leading axis of N states (a batch or a rollout) or a sequence of N.
+        ``env_index`` picks one env of batched states (``[T, N, ...]`` -> T images).
+        Raises ``ValueError`` for an unknown camera, listing the model's cameras.
+        """
+        cam = camera_id(model, camera)
+        fields, batched = _host_state(data_or_batch, env_index)
+        nq = fields["qpos"].shape[-1]
+        if nq != model.nq:
+            raise ValueError(f"state has nq={nq} but the model has nq={model.nq}: wrong model?")
+        renderer = self._renderer(model, int(height), int(width))
+        mj_data = self._mj_data(model)
+        count = fields["qpos"].shape[0] if batched else 1
+        frames = np.empty((count, int(height), int(width), 3), np.uint8)
+        for i in range(count):
+            for name, value in fields.items():
+                value = value[i] if batched else value
+                if name == "time":
+                    mj_data.time = float(value)
+                elif value.size:
+                    getattr(mj_data, name)[...] = value
+            mujoco.mj_forward(model, mj_data)
+            renderer.update_scene(mj_data, camera=cam)
+            renderer.render(out=frames[i])
+        return frames if batched else frames[0]
+
+    def close(self) -> None:
+        """Free the OpenGL contexts and scratch data."""
+        for _, renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+        self._scratch.clear()
+
+    def __enter__(self) -> StateRenderer:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+_default_renderer: StateRenderer | None = None
+
+
+def default_renderer() -> StateRenderer:
+    """The process-wide renderer used by :func:`render` and :func:`render_rollout`."""
+    global _default_renderer
+    if _default_renderer is None:
+        _default_renderer = StateRenderer()
+    return _default_renderer
+
+
+def render(
+    model: mujoco.MjModel,
+    data_or_batch: Any,
+    camera: str | int = AGENT_VIEW,
+    height: int = 128,
+    width: int = 128,
+    env_index: int | None = None,
+) -> np.ndarray:
+    """:meth:`StateRenderer.render` with the process-wide renderer."""
+    return default_renderer().render(model, data_or_batch, camera, height, width, env_index)
+
+
+def render_rollout(
+    model: mujoco.MjModel,
+    datas_over_time: Any,
+    camera: str | int = AGENT_VIEW,
+    height: int = 128,
+    width: int = 128,
+    env_index: int | None = None,
+    renderer: StateRenderer | None = None,
+) -> np.ndarray:
+    """Frames ``uint8 [T, height, width, 3]`` of a rollout.
+
+    ``datas_over_time`` is an mjx.Data with a leading time axis (``[T, ...]``), or a
+    sequence of T single states; for a batched rollout (``[T, N, ...]``) pass ``env_index``.
+    """
+    if not isinstance(datas_over_time, (list, tuple)) and env_index is None:
+        if np.ndim(getattr(datas_over_time, _RANK_FIELD, np.zeros(0))) == 1:
+            raise ValueError("render_rollout needs a time axis: got one state (qpos is [nq])")
+    return (renderer or default_renderer()).render(
+        model, datas_over_time, camera, height, width, env_index=env_index)

@@ -1,0 +1,190 @@
+"""The discounted Hamilton-Jacobi Bellman target and discount schedules.
+
+The paper (Section 2, Eq. 1; after Fisac et al. 2019, "Bridging HJ reachability and RL")
+trains the safety critic towards
+
+    y = (1 - gamma) h(s) + gamma min(h(s), V(s')),
+
+whose fixed point tends to the undiscounted HJ value ``V(s) = min(h(s), max_a V(f(s, a)))``
+as ``gamma -> 1``. Training starts at a small gamma (a short, easy horizon) and anneals it
+towards 0.99 (paper, Appendix table: 0.5 -> 0.99). A schedule maps training *progress*
+(0 at the first epoch, 1 at the last) to gamma; each is a small frozen dataclass, jit-safe,
+written as a string spec such as ``"linear:0.5:0.99"`` (see :func:`from_spec`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Protocol, Union
+
+import jax
+import jax.numpy as jnp
+
+Scalar = Union[float, jax.Array]
+
+
+def hj_target(h: jax.Array, next_value: jax.Array, gamma: Scalar, terminal: jax.Array) -> jax.Array:
+    """Discounted HJ target (paper Eq. 1): ``(1 - gamma) h + gamma min(h, V(s'))``.
+
+    ``terminal`` (bool or {0, 1}) marks transitions with no successor to bootstrap from:
+    there the target is ``h`` itself, as if ``V(s') = +inf`` (nothing after the end can
+    fail). All arguments broadcast.
+    """
+    bootstrapped = (1.0 - gamma) * h + gamma * jnp.minimum(h, next_value)
+    return jnp.where(jnp.asarray(terminal) > 0.5, h, bootstrapped)
+
+
+class Schedule(Protocol):
+    """Maps training progress in [0, 1] (clipped) to a discount factor."""
+
+    def __call__(self, progress: Scalar) -> jax.Array: ...
+
+    @property
+    def spec(self) -> str: ...
+
+
+def _progress(progress: Scalar, until: float) -> jax.Array:
+    """Progress rescaled so that the schedule reaches its end value at ``until``."""
+    return jnp.clip(jnp.asarray(progress, jnp.float32) / until, 0.0, 1.0)
+
+
+def _check_gamma(name: str, value: float) -> None:
+    if not 0.0 <= value < 1.0:
+        raise ValueError(f"{name}: discount {value} must lie in [0, 1)")
+
+
+def _check_until(name: str, until: float) -> None:
+    if not 0.0 < until <= 1.0:
+        raise ValueError(f"{name}: 'until' {until} must lie in (0, 1]")
+
+
+@dataclasses.dataclass(frozen=True)
+class Constant:
+    """gamma fixed for the whole run."""
+
+    gamma: float
+
+    def __post_init__(self):
+        _check_gamma("constant", self.gamma)
+
+    def __call__(self, progress: Scalar) -> jax.Array:
+        return jnp.full(jnp.shape(progress), self.gamma, jnp.float32)
+
+    @property
+    def spec(self) -> str:
+        return f"constant:{self.gamma:g}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Linear:
+    """gamma moves linearly from ``start`` to ``end``, reached at progress ``until``."""
+
+    start: float
+    end: float
+    until: float = 1.0
+
+    def __post_init__(self):
+        _check_gamma("linear", self.start)
+        _check_gamma("linear", self.end)
+        _check_until("linear", self.until)
+
+    def __call__(self, progress: Scalar) -> jax.Array:
+        p = _progress(progress, self.until)
+        return self.start + (self.end - self.start) * p
+
+    @property
+    def spec(self) -> str:
+        return f"linear:{self.start:g}:{self.end:g}" + ("" if self.until == 1.0 else f":{self.until:g}")
+
+
+@dataclasses.dataclass(frozen=True)
+class GeometricToOne:
+    """``1 - gamma`` shrinks geometrically from ``1 - start`` to ``1 - end`` (at ``until``).
+
+    The annealing of Fisac et al. (``1 - gamma <- k (1 - gamma)`` every period), in the
+    continuous limit: equal progress steps multiply the horizon ``1 / (1 - gamma)`` by
+    equal factors, so most of the run is spent at long horizons.
+    """
+
+    start: float
+    end: float
+    until: float = 1.0
+
+    def __post_init__(self):
+        _check_gamma("geometric", self.start)
+        _check_gamma("geometric", self.end)
+        _check_until("geometric", self.until)
+
+    def __call__(self, progress: Scalar) -> jax.Array:
+        p = _progress(progress, self.until)
+        ratio = (1.0 - self.end) / (1.0 - self.start)
+        return 1.0 - (1.0 - self.start) * ratio**p
+
+    @property
+    def spec(self) -> str:
+        return f"geometric:{self.start:g}:{self.end:g}" + (
+            "" if self.until == 1.0 else f":{self.until:g}"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Piecewise:
+    """Steps: ``values[i]`` from progress ``starts[i]`` on (``starts[0]`` must be 0)."""
+
+    values: tuple[float, ...]
+    starts: tuple[float, ...]
+
+    def __post_init__(self):
+        if len(self.values) != len(self.starts) or not self.values:
+            raise ValueError(
+                f"piecewise: need one start per value, got values={self.values} "
+                f"starts={self.starts}"
+            )
+        if self.starts[0] != 0.0 or list(self.starts) != sorted(self.starts):
+            raise ValueError(f"piecewise: starts {self.starts} must begin at 0 and increase")
+        for v in self.values:
+            _check_gamma("piecewise", v)
+
+    def __call__(self, progress: Scalar) -> jax.Array:
+        p = jnp.asarray(progress, jnp.float32)
+        index = jnp.searchsorted(jnp.asarray(self.starts, jnp.float32), p, side="right") - 1
+        return jnp.asarray(self.values, jnp.float32)[jnp.clip(index, 0, len(self.values) - 1)]
+
+    @property
+    def spec(self) -> str:
+        return "piecewise:" + ":".join(f"{v:g}@{s:g}" for v, s in zip(self.values, self.starts))
+
+
+SPEC_FORMATS = {
+    "constant": "constant:GAMMA",
+    "linear": "linear:START:END[:UNTIL]",
+    "geometric": "geometric:START:END[:UNTIL]",
+    "piecewise": "piecewise:GAMMA@START:GAMMA@START:... (first START is 0)",
+}
+
+
+def from_spec(spec: str) -> Schedule:
+    """Parse a schedule spec, e.g. ``"linear:0.5:0.99"``, ``"geometric:0.5:0.99:0.8"``,
+    ``"constant:0.99"``, ``"piecewise:0.5@0:0.9@0.3:0.99@0.6"``. ``UNTIL`` is the progress
+    at which the end value is reached (default 1, the last epoch)."""
+    kind, _, rest = spec.strip().partition(":")
+    accepted = "; ".join(SPEC_FORMATS.values())
+    if kind not in SPEC_FORMATS:
+        raise ValueError(f"unknown discount schedule {kind!r} in {spec!r}; accepted: {accepted}")
+    fields = rest.split(":") if rest else []
+    try:
+        if kind == "piecewise":
+            pairs = [f.split("@") for f in fields]
+            if not pairs or any(len(p) != 2 for p in pairs):
+                raise ValueError("expected GAMMA@START pairs")
+            return Piecewise(tuple(float(v) for v, _ in pairs), tuple(float(s) for _, s in pairs))
+        numbers = [float(f) for f in fields]
+        if kind == "constant" and len(numbers) == 1:
+            return Constant(numbers[0])
+        if kind in ("linear", "geometric") and len(numbers) in (2, 3):
+            return (Linear if kind == "linear" else GeometricToOne)(*numbers)
+        raise ValueError(f"wrong number of fields ({len(numbers)})")
+    except ValueError as err:
+        raise ValueError(
+            f"bad discount schedule {spec!r} ({err}); expected {SPEC_FORMATS[kind]}"
+        ) from None

@@ -1,0 +1,261 @@
+"""``mjx-hj train``, ``mjx-hj sweep`` and ``mjx-hj bench learner``.
+
+    mjx-hj train --task safe_grab --obs gt --filter general --out runs/grab [--resume]
+    mjx-hj train --task toy --filter single --out runs/toy --epochs 100 --num-envs 64
+    mjx-hj sweep --task toy --out runs/sweep --vary discount=linear:0.5:0.99,constant:0.99 --vary seed=1,2
+    mjx-hj bench learner [--task safe_grab] [--json]
+
+Every :class:`~mjx_hj.train.config.TrainConfig` field is an option (``--critic-lr``,
+``--num-envs``, ...) with the paper's value as default. Tasks come from
+``mjx_hj.envs.make``; ``toy`` is the DriftingBoat toy env (always available).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+import types
+import typing
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_hj.envs.base import Env
+from mjx_hj.train.config import TrainConfig
+
+TOY = "toy"
+SET_BY_NAMED_OPTIONS = ("task", "obs_mode", "filter_kind")  # --task / --obs / --filter
+
+
+def make_env(task: str) -> Env:
+    """``toy`` -> DriftingBoat; any other name through the task registry ``mjx_hj.envs.make``."""
+    if task == TOY:
+        from mjx_hj.envs.toy import DriftingBoat
+
+        return DriftingBoat()
+    import mjx_hj.envs as envs
+
+    make = getattr(envs, "make", None)
+    if make is None:
+        raise ValueError(
+            f"unknown task {task!r}: the task registry mjx_hj.envs.make is not available yet; "
+            f"accepted now: [{TOY!r}]"
+        )
+    return make(task)
+
+
+def _option_type(field: dataclasses.Field):
+    """(argparse type, is_tuple) of a TrainConfig field from its annotation."""
+    hint = typing.get_type_hints(TrainConfig)[field.name]
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        hint = args[0]
+    if typing.get_origin(hint) is tuple:
+        return int, True
+    return hint, False
+
+
+def add_config_options(parser: argparse.ArgumentParser) -> None:
+    """One ``--kebab-case`` option per TrainConfig field (defaults: the paper's values)."""
+    group = parser.add_argument_group("hyperparameters (defaults: the paper's table)")
+    for field in dataclasses.fields(TrainConfig):
+        if field.name in SET_BY_NAMED_OPTIONS:
+            continue
+        kind, is_tuple = _option_type(field)
+        flag = "--" + field.name.replace("_", "-")
+        if is_tuple:
+            group.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=field.default,
+                               metavar="K,K,...", help=f"comma-separated (default: all)")
+        else:
+            group.add_argument(flag, type=kind, default=field.default, help=f"default: {field.default}")
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name not in SET_BY_NAMED_OPTIONS}
+    if args.obs not in ("gt",):
+        raise ValueError(
+            f"--obs {args.obs!r}: the VL path (pooled latents from mjx_hj.encoders) is not built "
+            "yet; accepted: ['gt']"
+        )
+    obs_mode = "toy" if args.task == TOY else args.obs
+    return TrainConfig(task=args.task, obs_mode=obs_mode, filter_kind=getattr(args, "filter", "general"), **values)
+
+
+def _fail(command: str, err: Exception) -> int:
+    print(f"mjx-hj {command}: {err}", file=sys.stderr)
+    return 2
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from mjx_hj.train.loop import train
+
+    try:
+        config = config_from_args(args)
+        env = make_env(args.task)
+        train(env, config, out_dir=args.out, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
+        return _fail("train", err)
+    print(f"filter saved to {os.path.join(args.out, 'filter')}")
+    return 0
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    from mjx_hj.train import sweep
+
+    try:
+        base = config_from_args(args)
+        vary: dict[str, list[Any]] = {}
+        for item in args.vary:
+            field, sep, values = item.partition("=")
+            field = field.replace("-", "_")
+            if not sep or not values:
+                raise ValueError(f"--vary {item!r}: expected FIELD=V1,V2,...")
+            vary[field] = [sweep.parse_value(base, field, v) for v in values.split(",")]
+        configs = sweep.variants(base, vary)
+        env = make_env(args.task)
+        rows = sweep.sweep(env, base, configs, out_dir=args.out, resume=args.resume, progress=not args.quiet,
+                           eval_episodes=args.eval_episodes)
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
+        return _fail("sweep", err)
+    print(sweep.markdown(rows))
+    print(f"tables written to {os.path.join(args.out, 'sweep.md')} and sweep.json")
+    return 0
+
+
+def hardware() -> dict[str, Any]:
+    device = jax.devices()[0]
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {
+        "backend": device.platform,
+        "device": device.device_kind if device.platform != "cpu" else (platform.processor() or platform.machine()),
+        "devices": jax.device_count(),
+        "cpu_cores": cores,
+        "jax": jax.__version__,
+    }
+
+
+def _best_time(fn, state, repeats: int):
+    """(best seconds of ``repeats`` calls after a warm-up, final state)."""
+    state = jax.block_until_ready(fn(state))
+    best = float("inf")
+    for _ in range(repeats):
+        tick = time.perf_counter()
+        state = jax.block_until_ready(fn(state))
+        best = min(best, time.perf_counter() - tick)
+    return best, state
+
+
+def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3) -> dict[str, Any]:
+    """Gradient steps/s of the update alone, and env and gradient steps/s of whole epochs."""
+    from mjx_hj.train import loop, replay
+    from mjx_hj.train.sac_hj import make_learn
+
+    tick = time.perf_counter()
+    population = loop.population_for(env, config)
+    prog = loop.program(env, loop.Shape.of(config), 1, False)
+    hyper = population.hyper(env.action_size)
+    state = prog.init(population.keys(), hyper, None)
+    gammas = population.gammas(0)
+    epoch = lambda s: prog.epoch(s, hyper, gammas, None)[0]  # noqa: E731
+    state = jax.block_until_ready(epoch(state))  # compiles and fills the buffer a little
+    compile_s = time.perf_counter() - tick
+    epoch_s, state = _best_time(epoch, state, repeats)
+
+    # The update alone: grad_steps SAC-HJ steps on batches from the (filled) buffer.
+    learn = jax.jit(jax.vmap(make_learn(prog.actor, prog.critic, config.grad_steps, config.batch_size)))
+    one = lambda s: s.replace(training=learn(s.training, s.buffer, gammas, hyper, s.key)[0])  # noqa: E731
+    learn_s, _ = _best_time(one, state, repeats)
+    collect_s = max(epoch_s - learn_s, 1e-9)
+    return {
+        "task": task,
+        "batch_size": config.batch_size,
+        "mlp": f"{config.depth}x{config.hidden_size}",
+        "obs_size": env.observation_size,
+        "action_size": env.action_size,
+        "grad_steps_per_s": round(config.grad_steps / learn_s, 1),
+        "num_envs": config.num_envs,
+        "collect_steps": config.collect_steps,
+        "grad_steps_per_epoch": config.grad_steps,
+        "epoch_s": round(epoch_s, 4),
+        "training_env_steps_per_s": round(config.env_steps_per_epoch / epoch_s, 1),
+        "training_grad_steps_per_s": round(config.grad_steps / epoch_s, 1),
+        "collect_env_steps_per_s": round(config.env_steps_per_epoch / collect_s, 1),
+        "compile_s": round(compile_s, 2),
+        "replay_buffer_bytes": int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))),
+        **hardware(),
+    }
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    task = args.task
+    try:
+        env = make_env(task)
+    except ValueError as err:
+        if args.task != "safe_grab":
+            return _fail("bench learner", err)
+        print(f"note: {err}; benchmarking the toy env instead", file=sys.stderr)
+        task, env = TOY, make_env(TOY)
+    config = TrainConfig(
+        task=task, obs_mode="toy" if task == TOY else "gt", num_envs=args.num_envs, collect_steps=args.collect_steps,
+        grad_steps=args.grad_steps, batch_size=args.batch_size, hidden_size=args.hidden_size, depth=args.depth,
+        buffer_capacity=args.buffer_capacity,
+    )
+    result = bench_learner(env, task, config, args.repeats)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    print(f"bench learner {task}: MLP {result['mlp']}, batch {result['batch_size']}, "
+          f"obs {result['obs_size']}, action {result['action_size']}")
+    print(f"  gradient steps/s (update alone)   {result['grad_steps_per_s']:,.0f}")
+    print(f"  training epoch ({config.num_envs} envs x {config.collect_steps} steps + {config.grad_steps} grad steps): "
+          f"{result['epoch_s']:.3f} s")
+    print(f"  env steps/s during training       {result['training_env_steps_per_s']:,.0f}")
+    print(f"  grad steps/s during training      {result['training_grad_steps_per_s']:,.0f}")
+    print(f"  env steps/s of collection alone   {result['collect_env_steps_per_s']:,.0f}")
+    print(f"  compile (first epoch)             {result['compile_s']:.1f} s")
+    print(f"  hardware: {result['backend']} {result['device']} x{result['devices']}, "
+          f"{result['cpu_cores']} cores, jax {result['jax']}")
+    return 0
+
+
+def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+    for name, func, text in (
+        ("train", run_train, "train a General filter or a set of Single filters with SAC-HJ"),
+        ("sweep", run_sweep, "train K variants (schedules, seeds, scalars) in one program and compare"),
+    ):
+        parser = commands.add_parser(name, help=text, description=text)
+        parser.add_argument("--task", required=True, help="safe_grab, safe_wipe, stack_blocks_3, stack_blocks_4 or toy")
+        parser.add_argument("--obs", default="gt", help="observation path (gt)")
+        parser.add_argument("--out", required=True, help="run directory (checkpoints, logs, filter)")
+        parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+        parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+        if name == "train":
+            parser.add_argument("--filter", default="general", choices=("general", "single"))
+            parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
+                                help="end this call after that many epochs (checkpointed; --resume continues)")
+        else:
+            parser.add_argument("--vary", action="append", required=True, metavar="FIELD=V1,V2,...",
+                                help="values of a sweepable field; repeat for a Cartesian product")
+            parser.add_argument("--eval-episodes", type=int, default=256)
+        add_config_options(parser)
+        parser.set_defaults(func=func)
+
+    parser = bench.add_parser("learner", help="gradient steps/s and env steps/s during training")
+    parser.add_argument("--task", default="safe_grab", help="task (falls back to toy if the registry is missing)")
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--batch-size", type=int, default=512)
+    parser.add_argument("--hidden-size", type=int, default=512)
+    parser.add_argument("--depth", type=int, default=4)
+    parser.add_argument("--num-envs", type=int, default=256)
+    parser.add_argument("--collect-steps", type=int, default=16)
+    parser.add_argument("--grad-steps", type=int, default=64)
+    parser.add_argument("--buffer-capacity", type=int, default=200_000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.set_defaults(func=run_bench)

@@ -1,0 +1,207 @@
+"""Training configuration: the paper's hyperparameter table as defaults.
+
+Two kinds of fields:
+
+- *static* ones fix shapes and loop lengths (network sizes, batch, env count, steps per
+  epoch, buffer capacity); changing them recompiles;
+- *scalar* ones (:class:`Hyper`: learning rates, tau, cost scale, entropy settings,
+  behaviour mixture, ...) are traced values, so a sweep can ``vmap`` over them in one
+  program; with ``seed`` and ``discount`` they are what ``mjx-hj sweep`` may vary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mjx_hj import hj
+
+FILTER_KINDS = ("general", "single")
+OBS_MODES = ("gt", "vl", "toy")
+
+
+@struct.dataclass
+class Hyper:
+    """Scalar hyperparameters, traced (one value per population member under vmap)."""
+
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    alpha_lr: jax.Array
+    weight_decay: jax.Array
+    grad_clip_norm: jax.Array
+    tau: jax.Array
+    init_alpha: jax.Array
+    target_entropy: jax.Array
+    log_alpha_min: jax.Array
+    cost_scale: jax.Array
+    exploration_noise: jax.Array
+    behaviour_nominal: jax.Array
+    behaviour_actor: jax.Array
+    filter_threshold: jax.Array
+
+
+SCALAR_FIELDS = tuple(f.name for f in dataclasses.fields(Hyper))
+SWEEPABLE = SCALAR_FIELDS + ("seed", "discount")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """SAC-HJ settings. Paper values (Appendix, table of hyperparameters) are the defaults.
+
+    From the paper: discount 0.5 annealed to 0.99, tau 0.005, AdamW with learning rate
+    3e-4 for actor, critic and entropy coefficient, initial alpha 0.2, target entropy
+    -3.5 for 7-D and -1.5 for 3-D actions (``None`` here means ``-action_size / 2``,
+    which gives both), log alpha >= -8, log sigma in [-5, 2], gradient-clip norm 10,
+    cost scale 0.1, MLP 4 x 512, batch 512, replay 10^6, training seed 7.
+
+    Not in the paper: the AdamW weight decay (PyTorch's default 0.01) and the shape of
+    the annealing (``discount``: geometric approach of ``1 - gamma`` to 0.01, reached at
+    80% of the run, the continuous form of Fisac et al.'s ``1 - gamma <- k (1 - gamma)``).
+
+    MJX-parallel numbers (the paper collected 500 steps from one robosuite env per epoch
+    and took 800 gradient steps, i.e. ~820 sampled transitions per collected one, for
+    10^4 epochs over 3-5 days). Here one epoch collects ``num_envs x collect_steps``
+    transitions (default 2048 x 16 = 32,768) and takes ``grad_steps`` (512) updates; the
+    *replay ratio* ``grad_steps * batch_size / (num_envs * collect_steps)`` (default 8)
+    is the number of times each transition is sampled on average and does not depend on
+    the learning rate: fresh data is cheap with MJX, so a low ratio avoids overfitting
+    stale data while the gradient-step count (default 1000 epochs -> 512k updates) sets
+    how far the HJ backups propagate. ``total_env_steps`` (if set) overrides ``epochs``.
+    On the CPU (tests, toy env) use small values: e.g. 64 envs, 2 x 64 networks.
+
+    Behaviour policy (per environment, drawn again at every episode start):
+    ``behaviour_nominal`` nominal + Gaussian noise of std ``exploration_noise``,
+    ``behaviour_actor`` actor samples, the rest the *filtered* noisy nominal (kept where
+    the current critic gives ``Q(z, a) >= filter_threshold``, else an actor sample). So
+    the buffer holds the nominal's unsafe approaches and the actor's recoveries.
+    """
+
+    # What to train
+    task: str = "safe_grab"  # label saved in the filter's spec (train() takes the env itself)
+    obs_mode: str = "gt"
+    filter_kind: str = "general"
+    single_constraints: tuple[int, ...] | None = None  # Single: atomic codes to train (all)
+    seed: int = 7
+    # Schedule and budget
+    discount: str = "geometric:0.5:0.99:0.8"
+    epochs: int = 1000
+    total_env_steps: int | None = None
+    num_envs: int = 2048
+    collect_steps: int = 16
+    grad_steps: int = 512
+    batch_size: int = 512
+    buffer_capacity: int = 1_000_000
+    # Networks
+    hidden_size: int = 512
+    depth: int = 4
+    # SAC-HJ (scalar: sweepable)
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    weight_decay: float = 0.01
+    grad_clip_norm: float = 10.0
+    tau: float = 0.005
+    init_alpha: float = 0.2
+    target_entropy: float | None = None
+    log_alpha_min: float = -8.0
+    cost_scale: float = 0.1
+    # Behaviour policy (scalar: sweepable)
+    exploration_noise: float = 0.3
+    behaviour_nominal: float = 0.4
+    behaviour_actor: float = 0.3
+    filter_threshold: float = 0.0
+    # Logging and checkpoints
+    checkpoint_every: int = 100
+    log_every: int = 1
+
+    def __post_init__(self):
+        if isinstance(self.single_constraints, list):
+            object.__setattr__(self, "single_constraints", tuple(self.single_constraints))
+        if self.filter_kind not in FILTER_KINDS:
+            raise ValueError(f"filter_kind {self.filter_kind!r} is not one of {list(FILTER_KINDS)}")
+        if self.obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
+        if self.single_constraints is not None and self.filter_kind != "single":
+            raise ValueError("single_constraints is only meaningful with filter_kind='single'")
+        for name in ("epochs", "num_envs", "collect_steps", "grad_steps", "batch_size",
+                     "buffer_capacity", "hidden_size", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.depth < 0:
+            raise ValueError(f"depth={self.depth} must be >= 0")
+        if self.buffer_capacity < self.num_envs:
+            raise ValueError(
+                f"buffer_capacity={self.buffer_capacity} must hold one step of all "
+                f"num_envs={self.num_envs} environments"
+            )
+        for name in ("behaviour_nominal", "behaviour_actor"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name}={getattr(self, name)} must lie in [0, 1]")
+        if self.behaviour_nominal + self.behaviour_actor > 1.0 + 1e-9:
+            raise ValueError(
+                f"behaviour_nominal + behaviour_actor = "
+                f"{self.behaviour_nominal + self.behaviour_actor} exceeds 1"
+            )
+        hj.from_spec(self.discount)  # raises with the accepted formats
+
+    # Derived numbers
+    @property
+    def env_steps_per_epoch(self) -> int:
+        return self.num_envs * self.collect_steps
+
+    @property
+    def num_epochs(self) -> int:
+        """``epochs``, or enough epochs for ``total_env_steps`` when that is set."""
+        if self.total_env_steps is None:
+            return self.epochs
+        return max(1, math.ceil(self.total_env_steps / self.env_steps_per_epoch))
+
+    @property
+    def replay_ratio(self) -> float:
+        """Average number of times a collected transition is sampled for a gradient."""
+        return self.grad_steps * self.batch_size / self.env_steps_per_epoch
+
+    @property
+    def schedule(self) -> hj.Schedule:
+        return hj.from_spec(self.discount)
+
+    def progress(self, epoch: int) -> float:
+        """Training progress of ``epoch``: 0 at the first, 1 at the last."""
+        return epoch / max(self.num_epochs - 1, 1)
+
+    def hyper(self, action_size: int) -> Hyper:
+        """The scalar hyperparameters as arrays (``target_entropy`` resolved)."""
+        values = {name: getattr(self, name) for name in SCALAR_FIELDS}
+        if values["target_entropy"] is None:
+            values["target_entropy"] = -action_size / 2.0
+        return Hyper(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+
+    # JSON round trip
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields {unknown}; accepted: {names}")
+        return cls(**values)
+
+    @classmethod
+    def from_json(cls, text: str) -> "TrainConfig":
+        return cls.from_dict(json.loads(text))
+
+    def differences(self, other: "TrainConfig", ignore: tuple[str, ...] = ()) -> list[str]:
+        """``'field: self_value != other_value'`` for each differing field."""
+        return [
+            f"{f.name}: {getattr(self, f.name)!r} != {getattr(other, f.name)!r}"
+            for f in dataclasses.fields(self)
+            if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)
+        ]

@@ -1,0 +1,510 @@
+"""The training loop: one jitted program per epoch, the host only logs and checkpoints.
+
+An epoch (for every member of the population, vmapped):
+
+1. collect ``collect_steps`` steps from ``num_envs`` parallel environments
+   (``lax.scan``; finished episodes restart through :func:`mjx_hj.envs.base.reset_where_done`),
+   acting with the behaviour mixture of :class:`~mjx_hj.train.config.TrainConfig`;
+2. insert the transitions into the device replay buffer;
+3. take ``grad_steps`` SAC-HJ gradient steps (``lax.scan``, :mod:`mjx_hj.train.sac_hj`).
+
+*Population.* The whole training state carries a leading member axis and the epoch is
+``vmap``-ed over it: a General filter is a population of one; a Single set is one member
+per atomic constraint ``k`` (episodes reset with ``env.reset_with_constraint(rng,
+one_hot(k))``); a sweep (:mod:`mjx_hj.train.sweep`) is one member per variant. Member
+``k``'s PRNG stream is ``fold_in(PRNGKey(seed), index_k)`` (``index_k`` = constraint index
+for Single filters, 0 otherwise), so a member trained alone equals the same member
+trained in a population.
+
+*Devices.* One code path for 1 or N devices: a 1-D mesh ``('data',)`` over
+``jax.devices()``; environments (axis ``N`` of the env state) and the replay buffer's
+stream axis are sharded along ``'data'``, parameters and optimiser states are replicated,
+and every sampled batch is sharded along ``'data'``, so XLA computes each gradient
+data-parallel and averages it with an all-reduce. ``num_envs`` and ``batch_size`` must
+divide by the device count. *Multi-host*: call ``jax.distributed.initialize()`` (with
+coordinator address, process count and id, or from the cluster's environment) in every
+process before anything else touches jax, then run the same ``train(...)`` everywhere:
+``jax.devices()`` then spans all hosts, the mesh and shardings above become global, and
+orbax writes each checkpoint cooperatively (give every process the same ``out_dir`` on a
+shared file system). Only process 0 should print (``jax.process_index() == 0``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from mjx_hj import constraints
+from mjx_hj.envs.base import Env, State, reset_where_done
+from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
+from mjx_hj.train import replay
+from mjx_hj.train.checkpoint import RunCheckpoints
+from mjx_hj.train.config import SWEEPABLE, Hyper, TrainConfig
+from mjx_hj.train.sac_hj import Transition, TrainingState, init_training_state, make_learn
+from mjx_hj.trained import FilterSpec, TrainedFilter
+
+NOMINAL, ACTOR, FILTERED = 0, 1, 2  # behaviour modes
+DATA = "data"
+
+
+@struct.dataclass
+class MemberState:
+    """Everything one population member carries from epoch to epoch."""
+
+    training: TrainingState
+    env_state: State  # [N, ...]
+    mode: jax.Array  # [N] behaviour mode of each environment's current episode
+    buffer: replay.ReplayBuffer
+    key: jax.Array
+    epoch: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Shape:
+    """The static part of a config: shapes and loop lengths (changing it recompiles)."""
+
+    num_envs: int
+    collect_steps: int
+    grad_steps: int
+    batch_size: int
+    buffer_capacity: int
+    hidden_size: int
+    depth: int
+
+    @classmethod
+    def of(cls, config: TrainConfig) -> "Shape":
+        return cls(*(getattr(config, f.name) for f in dataclasses.fields(cls)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Population:
+    """Members trained together: configs differing only in sweepable fields."""
+
+    configs: tuple[TrainConfig, ...]
+    codes: np.ndarray | None = None  # [P, C] constraint code per member (Single); None: env.reset
+    indices: tuple[int, ...] | None = None  # PRNG fold-in index per member
+
+    def __post_init__(self):
+        if not self.configs:
+            raise ValueError("a population needs at least one member")
+        base = self.configs[0]
+        for i, c in enumerate(self.configs[1:], 1):
+            differ = base.differences(c, ignore=SWEEPABLE + ("single_constraints",))
+            if differ:
+                raise ValueError(
+                    f"population member {i} differs from member 0 in non-sweepable fields: "
+                    f"{differ}; only {list(SWEEPABLE)} may vary"
+                )
+        if self.indices is None:
+            object.__setattr__(self, "indices", (0,) * len(self.configs))
+        if self.codes is not None and len(self.codes) != len(self.configs):
+            raise ValueError(f"{len(self.codes)} codes for {len(self.configs)} members")
+
+    @property
+    def size(self) -> int:
+        return len(self.configs)
+
+    def keys(self) -> jax.Array:
+        return jnp.stack([
+            jax.random.fold_in(jax.random.PRNGKey(c.seed), i) for c, i in zip(self.configs, self.indices)
+        ])
+
+    def hyper(self, action_size: int) -> Hyper:
+        return jax.tree.map(lambda *x: jnp.stack(x), *(c.hyper(action_size) for c in self.configs))
+
+    def gammas(self, epoch: int) -> jax.Array:
+        return jnp.stack([c.schedule(c.progress(epoch)) for c in self.configs]).astype(jnp.float32)
+
+
+def population_for(env: Env, config: TrainConfig) -> Population:
+    """General: one member. Single: one member per atomic constraint (``one_hot(k)``)."""
+    if config.filter_kind == "general":
+        return Population((config,))
+    size = constraint_size(env)
+    chosen = config.single_constraints or tuple(range(size))
+    bad = [k for k in chosen if not 0 <= k < size]
+    if bad:
+        raise ValueError(f"single_constraints {bad} outside [0, {size}) for {env.name}")
+    codes = np.eye(size, dtype=np.float32)[list(chosen)]
+    return Population((config,) * len(chosen), codes, tuple(chosen))
+
+
+def constraint_size(env: Env) -> int:
+    if not hasattr(env, "constraint_size") or not hasattr(env, "reset_with_constraint"):
+        raise ValueError(
+            f"{env.name} has no constraint_size / reset_with_constraint, so Single filters "
+            "cannot be trained on it; use filter_kind='general'"
+        )
+    return int(env.constraint_size)
+
+
+class WithConstraint(Env):
+    """``env`` whose every reset (also auto-resets) uses the constraint ``code``."""
+
+    def __init__(self, env: Env, code: jax.Array):
+        self.env, self.code = env, code
+
+    def reset(self, rng):
+        return self.env.reset_with_constraint(rng, self.code)
+
+    def step(self, state, action):
+        return self.env.step(state, action)
+
+    def nominal_action(self, state):
+        return self.env.nominal_action(state)
+
+    @property
+    def observation_size(self):
+        return self.env.observation_size
+
+    @property
+    def action_size(self):
+        return self.env.action_size
+
+
+def draw_modes(key: jax.Array, n: int, hyper: Hyper) -> jax.Array:
+    u = jax.random.uniform(key, (n,))
+    return jnp.where(
+        u < hyper.behaviour_nominal,
+        NOMINAL,
+        jnp.where(u < hyper.behaviour_nominal + hyper.behaviour_actor, ACTOR, FILTERED),
+    ).astype(jnp.int32)
+
+
+class Program:
+    """The jitted init and epoch of one (env, shape, population size), with shardings."""
+
+    def __init__(self, env: Env, shape: Shape, size: int, with_codes: bool):
+        self.env, self.shape, self.size, self.with_codes = env, shape, size, with_codes
+        self.mesh = Mesh(np.asarray(jax.devices()), (DATA,))
+        devices = self.mesh.size
+        for name in ("num_envs", "batch_size"):
+            if getattr(shape, name) % devices:
+                raise ValueError(f"{name}={getattr(shape, name)} must divide by the {devices} devices")
+        if shape.collect_steps > shape.buffer_capacity // shape.num_envs:
+            raise ValueError(
+                f"collect_steps={shape.collect_steps} exceeds the buffer's "
+                f"{shape.buffer_capacity // shape.num_envs} time slots (capacity / num_envs)"
+            )
+        self.actor = Actor(env.action_size, shape.hidden_size, shape.depth)
+        self.critic = TwinCritic(shape.hidden_size, shape.depth)
+        batch_sharding = NamedSharding(self.mesh, P(DATA))
+        self.learn = make_learn(
+            self.actor, self.critic, shape.grad_steps, shape.batch_size,
+            lambda batch: jax.lax.with_sharding_constraint(batch, batch_sharding),
+        )
+        example = self._example_args()
+        abstract = jax.eval_shape(jax.vmap(self._init_member), *example)
+        self.sharding = self._shardings(abstract)
+        self.abstract = jax.tree.map(
+            lambda s, sh: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=sh), abstract, self.sharding
+        )
+        replicated = NamedSharding(self.mesh, P())
+        self.init = jax.jit(jax.vmap(self._init_member), out_shardings=self.sharding)
+        self.epoch = jax.jit(
+            jax.vmap(self._epoch_member), out_shardings=(self.sharding, replicated), donate_argnums=0
+        )
+
+    def _example_args(self):
+        keys = jnp.zeros((self.size, 2), jnp.uint32)
+        hyper = TrainConfig().hyper(self.env.action_size)
+        hyper = jax.tree.map(lambda x: jnp.broadcast_to(x, (self.size,)), hyper)
+        codes = jnp.zeros((self.size, constraint_size(self.env))) if self.with_codes else None
+        return keys, hyper, codes
+
+    def _shardings(self, abstract: MemberState) -> MemberState:
+        replicated = NamedSharding(self.mesh, P())
+        per_env = NamedSharding(self.mesh, P(None, DATA))  # [P, N, ...]
+        per_stream = NamedSharding(self.mesh, P(None, None, DATA))  # [P, T, N, ...]
+        everywhere = lambda tree, sh: jax.tree.map(lambda _: sh, tree)  # noqa: E731
+        return MemberState(
+            training=everywhere(abstract.training, replicated),
+            env_state=everywhere(abstract.env_state, per_env),
+            mode=per_env,
+            buffer=replay.ReplayBuffer(
+                everywhere(abstract.buffer.data, per_stream), replicated, replicated
+            ),
+            key=replicated,
+            epoch=replicated,
+        )
+
+    def _env(self, code) -> Env:
+        return self.env if code is None else WithConstraint(self.env, code)
+
+    def _init_member(self, key: jax.Array, hyper: Hyper, code) -> MemberState:
+        env, n = self._env(code), self.shape.num_envs
+        k_params, k_env, k_mode, k_run = jax.random.split(key, 4)
+        training = init_training_state(self.actor, self.critic, env.observation_size, hyper, k_params)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
+        one = jax.tree.map(lambda x: x[0], env_state)
+        example = Transition(one.obs, jnp.zeros((env.action_size,)), one.h, one.obs, one.h, one.done)
+        return MemberState(
+            training=training,
+            env_state=env_state,
+            mode=draw_modes(k_mode, n, hyper),
+            buffer=replay.init(example, self.shape.buffer_capacity, n),
+            key=k_run,
+            epoch=jnp.zeros((), jnp.int32),
+        )
+
+    def _behaviour(self, env: Env, training: TrainingState, state: State, mode, hyper: Hyper, key):
+        """Per-environment action of the behaviour mixture; returns (action, overridden)."""
+        k_noise, k_actor = jax.random.split(key)
+        nominal = jax.vmap(env.nominal_action)(state)
+        noisy = jnp.clip(nominal + hyper.exploration_noise * jax.random.normal(k_noise, nominal.shape), -1, 1)
+        mu, log_std = self.actor.apply(training.actor_params, state.obs)
+        sampled, _ = sample_action(mu, log_std, k_actor)
+        safe = jnp.min(self.critic.apply(training.critic_params, state.obs, noisy), -1) >= hyper.filter_threshold
+        filtered = jnp.where(safe[:, None], noisy, sampled)
+        action = jnp.where((mode == ACTOR)[:, None], sampled, jnp.where((mode == FILTERED)[:, None], filtered, noisy))
+        may_act = state.info.get("filter_may_act", jnp.ones_like(state.h)) > 0.5
+        action = jnp.where(may_act[:, None], action, noisy)
+        return action, (mode == FILTERED) & ~safe & may_act
+
+    def _collect(self, env: Env, ms: MemberState, hyper: Hyper, key):
+        n = self.shape.num_envs
+
+        def step(carry, key):
+            state, mode = carry
+            k_act, k_mode, k_reset = jax.random.split(key, 3)
+            action, overridden = self._behaviour(env, ms.training, state, mode, hyper, k_act)
+            nxt = jax.vmap(env.step)(state, action)
+            truncated = nxt.info.get("truncated", jnp.zeros_like(nxt.done))
+            transition = Transition(
+                obs=state.obs,
+                action=action,
+                h=state.h,
+                next_obs=jnp.where(jnp.isfinite(nxt.obs), nxt.obs, 0.0),
+                next_h=nxt.h,
+                terminal=nxt.done * (1.0 - truncated),
+            )
+            ended = nxt.done > 0.5
+            mode = jnp.where(ended, draw_modes(k_mode, n, hyper), mode)
+            nxt = reset_where_done(env, nxt, jax.random.split(k_reset, n))
+            stats = {
+                "collect/unsafe_fraction": jnp.mean(state.h < 0),
+                "collect/episodes_ended": jnp.sum(ended),
+                "collect/override_fraction": jnp.mean(overridden),
+            }
+            return (nxt, mode), (transition, stats)
+
+        keys = jax.random.split(key, self.shape.collect_steps)
+        (state, mode), (transitions, stats) = jax.lax.scan(step, (ms.env_state, ms.mode), keys)
+        stats = {k: (jnp.sum(v) if k.endswith("ended") else jnp.mean(v)) for k, v in stats.items()}
+        return state, mode, transitions, stats
+
+    def _epoch_member(self, ms: MemberState, hyper: Hyper, gamma, code):
+        env = self._env(code)
+        key, k_collect, k_learn, k_probe = jax.random.split(ms.key, 4)
+        env_state, mode, transitions, stats = self._collect(env, ms, hyper, k_collect)
+        buffer = replay.insert(ms.buffer, transitions)
+        training, learned = self.learn(ms.training, buffer, gamma, hyper, k_learn)
+        probe = replay.sample(buffer, k_probe, self.shape.batch_size).obs
+        mu, _ = self.actor.apply(training.actor_params, probe)
+        value = jnp.min(self.critic.apply(training.critic_params, probe, mean_action(mu)), -1)
+        metrics = {**learned, **stats, "gamma": gamma, "v_negative_fraction": jnp.mean(value < 0)}
+        ms = MemberState(training, env_state, mode, buffer, key, ms.epoch + 1)
+        return ms, metrics
+
+
+@functools.lru_cache(maxsize=8)
+def program(env: Env, shape: Shape, size: int, with_codes: bool) -> Program:
+    """Build (once per process) the jitted program; tests and sweeps reuse compilations."""
+    return Program(env, shape, size, with_codes)
+
+
+@dataclasses.dataclass
+class RunResult:
+    state: MemberState  # stacked over the population
+    history: list[dict[str, Any]]  # per epoch: {"epoch", "metrics": {name: [P] list}, "wall_s"}
+    program: Program
+    population: Population
+
+
+def vocabulary_of(env: Env, task: str) -> tuple[str, ...]:
+    """The constraint words in multi-hot order (env attribute, task vocabulary, or indices)."""
+    vocab = getattr(env, "vocabulary", None)
+    if vocab is not None:
+        return tuple(getattr(vocab, "training", vocab))
+    size = getattr(env, "constraint_size", 0)
+    if task in constraints.VOCABULARIES and len(constraints.vocabulary(task).training) == size:
+        return constraints.vocabulary(task).training
+    return tuple(f"constraint_{i}" for i in range(size))
+
+
+def run(
+    env: Env,
+    population: Population,
+    *,
+    out_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+    label: str = "train",
+) -> RunResult:
+    """Train ``population`` on ``env``; see :func:`train`. Returns the stacked final state."""
+    config = population.configs[0]
+    epochs = config.num_epochs
+    prog = program(env, Shape.of(config), population.size, population.codes is not None)
+    codes = None if population.codes is None else jnp.asarray(population.codes)
+    hyper = population.hyper(env.action_size)
+    vocabulary = vocabulary_of(env, config.task)
+    checkpoints = writer = None
+    if out_dir is not None:
+        out_dir = os.path.abspath(os.fspath(out_dir))
+        meta = {
+            "configs": [json.loads(c.to_json()) for c in population.configs],
+            "codes": None if population.codes is None else np.asarray(population.codes).tolist(),
+            "indices": list(population.indices),
+            "env": env.name,
+            "observation_size": env.observation_size,
+            "action_size": env.action_size,
+            "vocabulary": list(vocabulary),
+        }
+        checkpoints = RunCheckpoints(out_dir, meta)
+    if resume:
+        if checkpoints is None:
+            raise ValueError("resume=True needs out_dir (where the checkpoints are)")
+        state = checkpoints.restore(prog.abstract)
+    else:
+        if checkpoints is not None:
+            checkpoints.require_fresh()
+        state = prog.init(population.keys(), hyper, codes)
+    start = int(np.asarray(state.epoch)[0])
+    end = epochs if stop_after is None else min(epochs, start + stop_after)
+    if out_dir is not None and jax.process_index() == 0:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(os.path.join(out_dir, "tensorboard"))
+    bar = None
+    if progress and jax.process_index() == 0:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=epochs, initial=start, desc=label, unit="epoch", dynamic_ncols=True)
+    history: list[dict[str, Any]] = []
+    env_steps = population.size * config.env_steps_per_epoch
+    grad_steps = population.size * config.grad_steps
+    for epoch in range(start, end):
+        tick = time.perf_counter()
+        state, metrics = prog.epoch(state, hyper, population.gammas(epoch), codes)
+        metrics = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
+        wall = time.perf_counter() - tick
+        history.append({"epoch": epoch, "metrics": metrics, "wall_s": wall})
+        done = epoch + 1
+        if writer is not None and (done % config.log_every == 0 or done == end):
+            _log_scalars(writer, metrics, done, env_steps / wall, grad_steps / wall)
+        if bar is not None:
+            mean = {k: float(np.mean(v)) for k, v in metrics.items()}
+            bar.set_postfix_str(
+                f"env/s {env_steps / wall:,.0f} grad/s {grad_steps / wall:,.0f} "
+                f"Lq {mean['critic_loss']:.3g} Lpi {mean['actor_loss']:.3g} "
+                f"gamma {mean['gamma']:.3f} alpha {mean['alpha']:.3g} "
+                f"V<0 {mean['v_negative_fraction']:.2f}",
+                refresh=False,
+            )
+            bar.update(1)
+        if checkpoints is not None and (done % config.checkpoint_every == 0 or done == end):
+            checkpoints.save(done, state)
+    if bar is not None:
+        bar.close()
+    if writer is not None:
+        writer.close()
+    result = RunResult(state, history, prog, population)
+    if progress and history and jax.process_index() == 0:
+        print(summary(result, epochs))
+    return result
+
+
+def _log_scalars(writer, metrics: dict[str, list], step: int, env_rate: float, grad_rate: float) -> None:
+    writer.add_scalar("speed/env_steps_per_s", env_rate, step)
+    writer.add_scalar("speed/grad_steps_per_s", grad_rate, step)
+    for name, values in metrics.items():
+        values = np.atleast_1d(values)
+        for k, v in enumerate(values):
+            writer.add_scalar(name if len(values) == 1 else f"member{k}/{name}", float(v), step)
+
+
+def summary(result: RunResult, epochs: int) -> str:
+    """A few lines: epochs done, steps, speed (after the compiling first epoch), last metrics."""
+    history, config = result.history, result.population.configs[0]
+    done = history[-1]["epoch"] + 1
+    walls = [h["wall_s"] for h in history]
+    steady = float(np.median(walls[1:])) if len(walls) > 1 else walls[0]
+    p = result.population.size
+    last = {k: float(np.mean(v)) for k, v in history[-1]["metrics"].items()}
+    return "\n".join([
+        f"trained {done}/{epochs} epochs ({p} member{'s' if p > 1 else ''}) in {sum(walls):.1f} s "
+        f"(first epoch, with compilation, {walls[0]:.1f} s)",
+        f"  env steps {done * p * config.env_steps_per_epoch:,}  grad steps {done * p * config.grad_steps:,}  "
+        f"replay ratio {config.replay_ratio:.2f}",
+        f"  steady speed: {p * config.env_steps_per_epoch / steady:,.0f} env steps/s, "
+        f"{p * config.grad_steps / steady:,.0f} grad steps/s",
+        "  last epoch: " + ", ".join(
+            f"{k} {last[k]:.4g}" for k in ("critic_loss", "actor_loss", "alpha", "gamma", "v_negative_fraction")
+        ),
+    ])
+
+
+def filter_spec(env: Env, config: TrainConfig, n_filters: int) -> FilterSpec:
+    return FilterSpec(
+        obs_size=env.observation_size,
+        action_size=env.action_size,
+        hidden_size=config.hidden_size,
+        depth=config.depth,
+        task=config.task,
+        obs_mode=config.obs_mode,
+        kind=config.filter_kind,
+        n_filters=n_filters,
+        vocabulary=vocabulary_of(env, config.task),
+        config_json=config.to_json(),
+    )
+
+
+def trained_filter(env: Env, result: RunResult, member: int | None = None) -> TrainedFilter:
+    """The filter of one member (``member``), or of all members stacked (``None``)."""
+    training = jax.device_get(result.state.training)
+    config = result.population.configs[0 if member is None else member]
+    take = (lambda x: x) if member is None else (lambda x: x[member])
+    n = result.population.size if member is None else 1
+    return TrainedFilter(
+        jax.tree.map(take, training.actor_params),
+        jax.tree.map(take, training.critic_params),
+        filter_spec(env, config, n),
+    )
+
+
+def train(
+    env: Env,
+    config: TrainConfig,
+    *,
+    out_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> TrainedFilter:
+    """Train a General filter, or a stacked set of Single filters, on ``env``.
+
+    ``out_dir``: checkpoints (every ``checkpoint_every`` epochs and at the end),
+    ``config.json`` and ``vocabulary.json``, TensorBoard scalars and the final filter
+    (``out_dir/filter``). ``resume=True`` continues from the last checkpoint there and
+    gives exactly the result of an uninterrupted run. ``stop_after`` ends this call after
+    that many epochs (with a checkpoint), e.g. to split a run across time-limited jobs.
+    """
+    population = population_for(env, config)
+    result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, stop_after=stop_after)
+    trained = trained_filter(env, result, member=0 if config.filter_kind == "general" else None)
+    if out_dir is not None and jax.process_index() == 0:
+        trained.save(os.path.join(os.fspath(out_dir), "filter"))
+    return trained
+

@@ -1,0 +1,198 @@
+"""SAC-HJ: soft actor-critic trained on the discounted HJ Bellman target (paper Eq. 1).
+
+Critic (each of the twins ``Q_1, Q_2``), over transitions ``(s, a, s')`` of the buffer::
+
+    L(theta) = E[(Q_theta(s, a) - y)^2],
+    y = (1 - gamma) c h(s) + gamma min(c h(s), V(s')),
+    V(s') = min_i Qbar_i(s', a'),   a' ~ pi(. | s')  (target critics, conservative twin)
+
+with ``c`` the cost scale (0.1) and ``Qbar`` the Polyak-averaged target critics
+(``tau`` 0.005). Episode ends:
+
+- time-limit ends (``info["truncated"]``) are not ends of the dynamics: bootstrap as usual;
+- other ends (success, finished) are *absorbing*: the end state ``s'`` keeps its margin
+  forever, so ``V(s') = c h(s')`` (a collision at the last step still counts);
+- an end whose ``h(s')`` is not finite (physics blow-up) has no usable successor:
+  the target is ``y = c h(s)`` (:func:`mjx_hj.hj.hj_target` with ``terminal``).
+
+Entropy: as in SAC the actor maximises ``E[min_i Q_i(s, a) - alpha log pi(a | s)]`` and
+``alpha`` is tuned automatically towards the target entropy (``log alpha >= -8``). The
+entropy bonus is *not* added to the critic target: Q keeps the units of ``c h``, so its
+zero level set stays the learned safe-set boundary.
+
+Every optimiser is AdamW (lr 3e-4) behind global-norm clipping (10). Optimisers are built
+from the traced :class:`~mjx_hj.train.config.Hyper`, so population members (sweeps,
+Single filters) may use different learning rates in one vmapped program.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mjx_hj.hj import hj_target
+from mjx_hj.networks import Actor, TwinCritic, sample_action
+from mjx_hj.train import replay
+from mjx_hj.train.config import Hyper
+
+
+@struct.dataclass
+class Transition:
+    obs: jax.Array  # z_t
+    action: jax.Array  # a_t
+    h: jax.Array  # h(s_t), unscaled
+    next_obs: jax.Array  # z_{t+1} (before any auto-reset)
+    next_h: jax.Array  # h(s_{t+1}), unscaled
+    terminal: jax.Array  # 1.0: the episode ended at s_{t+1} other than by the time limit
+
+
+@struct.dataclass
+class TrainingState:
+    actor_params: Any
+    critic_params: Any
+    target_critic_params: Any
+    log_alpha: jax.Array
+    actor_opt_state: Any
+    critic_opt_state: Any
+    alpha_opt_state: Any
+    grad_steps: jax.Array
+
+
+def optimizers(hyper: Hyper) -> tuple[optax.GradientTransformation, ...]:
+    """(actor, critic, alpha) optimisers: clip by global norm, then AdamW."""
+
+    def make(lr):
+        return optax.flatten(optax.chain(
+            optax.clip_by_global_norm(hyper.grad_clip_norm),
+            optax.adamw(lr, weight_decay=hyper.weight_decay),
+        ))
+
+    return make(hyper.actor_lr), make(hyper.critic_lr), make(hyper.alpha_lr)
+
+
+def init_training_state(
+    actor: Actor, critic: TwinCritic, obs_size: int, hyper: Hyper, key: jax.Array
+) -> TrainingState:
+    k_actor, k_critic = jax.random.split(key)
+    z = jnp.zeros((obs_size,), jnp.float32)
+    actor_params = actor.init(k_actor, z)
+    critic_params = critic.init(k_critic, z, jnp.zeros((actor.action_size,), jnp.float32))
+    log_alpha = jnp.log(hyper.init_alpha)
+    actor_opt, critic_opt, alpha_opt = optimizers(hyper)
+    return TrainingState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=critic_params,
+        log_alpha=log_alpha,
+        actor_opt_state=actor_opt.init(actor_params),
+        critic_opt_state=critic_opt.init(critic_params),
+        alpha_opt_state=alpha_opt.init(log_alpha),
+        grad_steps=jnp.zeros((), jnp.int32),
+    )
+
+
+def make_losses(actor: Actor, critic: TwinCritic):
+    """The three SAC-HJ losses as closures over the networks (brax style)."""
+
+    def critic_loss(critic_params, state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
+        """Eq. 1 summed over the twins; returns ``(loss, (q, target))``."""
+        mu, log_std = actor.apply(state.actor_params, batch.next_obs)
+        next_action, _ = sample_action(mu, log_std, key)
+        bootstrap = jnp.min(critic.apply(state.target_critic_params, batch.next_obs, next_action), -1)
+        h, next_h = hyper.cost_scale * batch.h, hyper.cost_scale * batch.next_h
+        ended = batch.terminal > 0.5
+        known = jnp.isfinite(next_h)
+        next_value = jnp.where(ended, jnp.where(known, next_h, 0.0), bootstrap)
+        target = jax.lax.stop_gradient(hj_target(h, next_value, gamma, ended & ~known))
+        q = critic.apply(critic_params, batch.obs, batch.action)  # [B, 2]
+        loss = jnp.sum(jnp.mean((q - target[:, None]) ** 2, axis=0))
+        return loss, (q, target)
+
+    def actor_loss(actor_params, critic_params, log_alpha, obs, key):
+        """``E[alpha log pi(a|z) - min_i Q_i(z, a)]``, ``a ~ pi``; returns ``(loss, log_prob)``."""
+        mu, log_std = actor.apply(actor_params, obs)
+        action, log_prob = sample_action(mu, log_std, key)
+        q = jnp.min(critic.apply(critic_params, obs, action), -1)
+        alpha = jnp.exp(jax.lax.stop_gradient(log_alpha))
+        return jnp.mean(alpha * log_prob - q), log_prob
+
+    def alpha_loss(log_alpha, log_prob, target_entropy):
+        """``-log alpha E[log pi + target entropy]``: alpha grows when entropy is too low."""
+        return -log_alpha * jnp.mean(jax.lax.stop_gradient(log_prob) + target_entropy)
+
+    return critic_loss, actor_loss, alpha_loss
+
+
+def make_update(actor: Actor, critic: TwinCritic):
+    """One gradient step: critic, then actor (on the new critic), then alpha, then targets."""
+    critic_loss, actor_loss, alpha_loss = make_losses(actor, critic)
+    critic_grad = jax.value_and_grad(critic_loss, has_aux=True)
+    actor_grad = jax.value_and_grad(actor_loss, has_aux=True)
+    alpha_grad = jax.value_and_grad(alpha_loss)
+
+    def step(opt, grads, opt_state, params):
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    def update(state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
+        k_critic, k_actor = jax.random.split(key)
+        actor_opt, critic_opt, alpha_opt = optimizers(hyper)
+        (c_loss, (q, target)), grads = critic_grad(state.critic_params, state, batch, gamma, hyper, k_critic)
+        critic_params, critic_opt_state = step(critic_opt, grads, state.critic_opt_state, state.critic_params)
+        (a_loss, log_prob), grads = actor_grad(
+            state.actor_params, critic_params, state.log_alpha, batch.obs, k_actor
+        )
+        actor_params, actor_opt_state = step(actor_opt, grads, state.actor_opt_state, state.actor_params)
+        al_loss, grads = alpha_grad(state.log_alpha, log_prob, hyper.target_entropy)
+        log_alpha, alpha_opt_state = step(alpha_opt, grads, state.alpha_opt_state, state.log_alpha)
+        log_alpha = jnp.maximum(log_alpha, hyper.log_alpha_min)
+        target_critic_params = optax.incremental_update(
+            critic_params, state.target_critic_params, hyper.tau
+        )
+        state = state.replace(
+            actor_params=actor_params,
+            critic_params=critic_params,
+            target_critic_params=target_critic_params,
+            log_alpha=log_alpha,
+            actor_opt_state=actor_opt_state,
+            critic_opt_state=critic_opt_state,
+            alpha_opt_state=alpha_opt_state,
+            grad_steps=state.grad_steps + 1,
+        )
+        metrics = {
+            "critic_loss": c_loss,
+            "actor_loss": a_loss,
+            "alpha_loss": al_loss,
+            "alpha": jnp.exp(log_alpha),
+            "entropy": -jnp.mean(log_prob),
+            "q_mean": jnp.mean(q),
+            "target_mean": jnp.mean(target),
+        }
+        return state, metrics
+
+    return update
+
+
+def make_learn(actor: Actor, critic: TwinCritic, steps: int, batch_size: int,
+               constrain: Callable[[Any], Any] = lambda batch: batch):
+    """``steps`` gradient steps in a ``lax.scan``, each on a fresh uniform batch.
+
+    ``constrain`` places each sampled batch (e.g. shards it along the data axis so the
+    gradient is computed data-parallel and averaged across devices).
+    """
+    update = make_update(actor, critic)
+
+    def learn(state: TrainingState, buffer: replay.ReplayBuffer, gamma, hyper: Hyper, key):
+        def body(state, key):
+            k_sample, k_update = jax.random.split(key)
+            batch = constrain(replay.sample(buffer, k_sample, batch_size))
+            return update(state, batch, gamma, hyper, k_update)
+
+        state, metrics = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    return learn
