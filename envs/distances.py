@@ -28,19 +28,34 @@ shortest translation that separates the shapes):
   ``d = min(vertices of A vs box B, vertices of B vs box A, 12 x 12 edge-edge)``; overlapping,
   the separating-axis test over the 15 axes gives ``-PD`` exactly (convex polytopes);
 - box-cylinder, cylinder-cylinder: GJK on the Minkowski difference with exact support
-  functions (``GJK_ITERATIONS`` fixed steps, closest point of the simplex by enumerating its 15
-  faces) gives ``d``; overlapping, ``-PD = max_{|u|=1} sep(u)`` with
-  ``sep(u) = min_b u.b - max_a u.a`` is estimated from below by the best of ~60 candidate
-  directions (shape axes, their cross products, centre offsets, a Fibonacci sphere) refined by
-  a shrinking pattern search on the sphere.
+  functions (``GJK_ITERATIONS`` fixed steps; closest point of the simplex by enumerating its
+  15 faces, triangles through cross products so that float32 thin triangles stay accurate)
+  gives ``d``; overlapping, ``-PD = max_{|u|=1} sep(u)`` with ``sep(u) = min_b u.b - max_a u.a``
+  is estimated from below (never above ``-PD``) by the best of ~80 candidate directions (shape
+  axes, their cross products, centre offsets, GJK's last direction, a Fibonacci sphere), then
+  a Nelder-Mead search on the sphere from the best ``_NM_STARTS``.
 
-Measured accuracy (float32, 2,000 random poses per pair kind, sizes 1-15 cm, gaps up to
-10 cm; reference: float64 SLSQP on ``min |a - b|^2`` over both shapes, and dense sampling):
-apart, every pair kind agrees with the reference within 3e-6 m (box-box, capsule-*,
-sphere-*) and within 2e-5 m (box-cylinder, cylinder-cylinder); see the numbers in
-``tests/test_distances.py`` and the report of ``scripts/bench_distances.py --accuracy``.
-Overlapping, box-box and sphere-X give ``-PD`` to float precision; box-cylinder and
-cylinder-cylinder give a lower bound of ``-PD`` (never above it) within 1 mm of it.
+Same-kind pairs are evaluated in a canonical argument order, so ``d(a, b) == d(b, a)``
+bit for bit; cross-kind pairs run one kernel for both orders.
+
+Measured accuracy (float32; ``python tests/test_distances.py --accuracy 1000``: per pair kind
+1,000 random separated poses, gaps 1 mm - 10 cm, sizes 1-15 cm, random rotations, against
+float64 SLSQP on ``min |x - y|^2`` over both shapes; 250 overlapping poses, 2-30 mm deep,
+against ``-PD`` from 60,000 directions plus Nelder-Mead):
+
+=====================  ================  ==========================================
+pair                   apart: max error  overlapping: ours - (-PD)
+=====================  ================  ==========================================
+sphere-*               4e-8 m            within 3e-6 m (exact)
+capsule-capsule        4e-8 m            within 2e-8 m on these poses (segments apart)
+capsule-box / -cyl.    4e-8 m            0 to +3e-3 m (segment-depth value, by design)
+box-box                4e-8 m            within 3e-8 m (exact SAT)
+box-cylinder           1e-6 m            -4.7e-5 to 0 m (lower bound)
+cylinder-cylinder      5e-7 m            -2.1e-5 to 0 m (lower bound)
+=====================  ================  ==========================================
+
+Within 0.1 mm of contact (either side) the GJK pairs stay within 2.5e-5 m and never get the
+sign wrong (480 poses per pair kind).
 
 No Python branching on traced values, static iteration counts, and every division is guarded,
 so degenerate input (zero rotation matrices, zero-length segments, coincident shapes, zero
@@ -49,7 +64,7 @@ sizes) gives finite values.
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -60,7 +75,11 @@ KINDS: tuple[str, ...] = ("sphere", "capsule", "box", "cylinder")
 
 GOLDEN_ITERATIONS = 28
 GJK_ITERATIONS = 24
-NELDER_MEAD_ITERATIONS = 30
+NELDER_MEAD_ITERATIONS = 24
+# Unroll factor of every fixed-iteration loop (lax.fori_loop). 1 keeps CPU compiles short
+# (full unrolling made a capsule-box compile 9x slower on the CPU); on a GPU a larger factor
+# trades compile time for fewer kernel launches per call.
+LOOP_UNROLL: int = 1
 # Distance returned for pairs masked out of a minimum (finite so that h stays finite).
 MASKED_DISTANCE = 1e3
 
@@ -282,7 +301,7 @@ def _golden_min_on_segment(
 ) -> jax.Array:
     """Minimum of a convex function ``f(point)`` along the segment ``[p0, p1]``."""
     inv_phi = (np.sqrt(5.0) - 1.0) / 2.0
-    point = lambda t: p0 + t[..., None] * (p1 - p0)  # noqa: E731
+    point = lambda t: p0 + t[..., None] * (p1 - p0)
     lo = jnp.zeros(p0.shape[:-1], p0.dtype)
     hi = jnp.ones(p0.shape[:-1], p0.dtype)
     c = hi - inv_phi
@@ -304,7 +323,7 @@ def _golden_min_on_segment(
         new_fd = jnp.where(left, fc, fp)
         return new_lo, new_hi, new_c, new_d, new_fc, new_fd, jnp.minimum(best, fp)
 
-    carry = jax.lax.fori_loop(0, iterations, body, (lo, hi, c, d, fc, fd, best))
+    carry = jax.lax.fori_loop(0, iterations, body, (lo, hi, c, d, fc, fd, best), unroll=LOOP_UNROLL)
     return carry[-1]
 
 
@@ -325,7 +344,7 @@ def _sd_capsule_capsule(a: Shape, b: Shape) -> jax.Array:
 
 def _sd_capsule_convex(capsule: Shape, other: Shape) -> jax.Array:
     p0, p1 = _capsule_segment(capsule)
-    f = lambda x: point_signed_distance(x, other)  # noqa: E731
+    f = lambda x: point_signed_distance(x, other)
     return _golden_min_on_segment(f, p0, p1, GOLDEN_ITERATIONS) - capsule.size[0]
 
 
@@ -334,7 +353,12 @@ _BOX_SIGNS = np.array(
 )
 # Box edges as pairs of vertex sign vectors that differ in one coordinate.
 _BOX_EDGES = np.array(
-    [(i, j) for i in range(8) for j in range(i + 1, 8) if np.sum(_BOX_SIGNS[i] != _BOX_SIGNS[j]) == 1],
+    [
+        (i, j)
+        for i in range(8)
+        for j in range(i + 1, 8)
+        if np.sum(_BOX_SIGNS[i] != _BOX_SIGNS[j]) == 1
+    ],
     np.int32,
 )
 assert _BOX_EDGES.shape == (12, 2)
@@ -366,9 +390,7 @@ def _sd_box_box(a: Shape, b: Shape) -> jax.Array:
     vertex_face = jnp.minimum(jnp.min(sdf_box(va, b)), jnp.min(sdf_box(vb, a)))
     ea0, ea1 = va[_BOX_EDGES[:, 0]], va[_BOX_EDGES[:, 1]]
     eb0, eb1 = vb[_BOX_EDGES[:, 0]], vb[_BOX_EDGES[:, 1]]
-    edge_edge = segment_segment_distance(
-        ea0[:, None], ea1[:, None], eb0[None, :], eb1[None, :]
-    )
+    edge_edge = segment_segment_distance(ea0[:, None], ea1[:, None], eb0[None, :], eb1[None, :])
     apart = jnp.minimum(vertex_face, jnp.min(edge_edge))
     separation = _box_box_separation(a, b)
     return jnp.where(separation > 0.0, apart, separation)
@@ -385,7 +407,7 @@ def support(shape: Shape, direction: jax.Array) -> jax.Array:
     """
     _check_kind(shape.kind)
     c, rot, size = shape.pos, shape.rot, shape.size
-    sign = lambda x: jnp.where(x >= 0.0, 1.0, -1.0)  # noqa: E731
+    sign = lambda x: jnp.where(x >= 0.0, 1.0, -1.0)
     zero = jnp.zeros((), direction.dtype)
     if shape.kind == "sphere":
         unit, _ = _normalize(direction, jnp.zeros(3, direction.dtype))
@@ -435,25 +457,29 @@ def _closest_on_simplex(points: jax.Array) -> tuple[jax.Array, jax.Array]:
     t = _safe_div(-_dot(e0, ed), edd)
     edge_ok = (edd > 1e-14) & (t > 0.0) & (t < 1.0)
     edge_pt = e0 + t[:, None] * ed
-    # Triangles.
-    t0 = points[_TRIS4[:, 0]]
-    u1 = points[_TRIS4[:, 1]] - t0
-    u2 = points[_TRIS4[:, 2]] - t0
-    g11, g12, g22 = _dot(u1, u1), _dot(u1, u2), _dot(u2, u2)
-    r1, r2 = -_dot(t0, u1), -_dot(t0, u2)
-    det = g11 * g22 - g12 * g12
-    det_ok = det > 1e-7 * g11 * g22 + 1e-24
-    s1 = _safe_div(r1 * g22 - r2 * g12, det, 0.0)
-    s2 = _safe_div(g11 * r2 - g12 * r1, det, 0.0)
-    tri_ok = det_ok & (s1 > 0.0) & (s2 > 0.0) & (s1 + s2 < 1.0)
-    tri_pt = t0 + s1[:, None] * u1 + s2[:, None] * u2
+    # Triangles: project the origin on the plane (cross products are better conditioned in
+    # float32 than the Gram system), then barycentric coordinates from sub-triangle areas.
+    ta, tb, tc = points[_TRIS4[:, 0]], points[_TRIS4[:, 1]], points[_TRIS4[:, 2]]
+    normal = jnp.cross(tb - ta, tc - ta)
+    nn = _dot(normal, normal)
+    scale = _dot(tb - ta, tb - ta) * _dot(tc - ta, tc - ta)
+    plane_ok = nn > 1e-10 * scale + 1e-30
+    tri_pt = _safe_div(_dot(ta, normal), nn, 0.0)[:, None] * normal
+    la = _safe_div(_dot(jnp.cross(tb - tri_pt, tc - tri_pt), normal), nn, 0.0)
+    lb = _safe_div(_dot(jnp.cross(tc - tri_pt, ta - tri_pt), normal), nn, 0.0)
+    lc = _safe_div(_dot(jnp.cross(ta - tri_pt, tb - tri_pt), normal), nn, 0.0)
+    tri_ok = plane_ok & (la > 0.0) & (lb > 0.0) & (lc > 0.0)
+    # The point itself as a convex combination, so that it lies in the hull (an upper bound).
+    total = la + lb + lc
+    total = jnp.where(jnp.abs(total) > 1e-30, total, 1.0)
+    tri_pt = (la[:, None] * ta + lb[:, None] * tb + lc[:, None] * tc) / total[:, None]
     # Tetrahedron: does it contain the origin?
     m = (points[1:] - points[0]).T  # columns are edge vectors
-    det_m = jnp.linalg.det(m)
-    scale = jnp.prod(_norm(m.T)) + 1e-30
     cof = jnp.stack(
         [jnp.cross(m[:, 1], m[:, 2]), jnp.cross(m[:, 2], m[:, 0]), jnp.cross(m[:, 0], m[:, 1])]
     )
+    det_m = _dot(m[:, 0], cof[0])  # triple product
+    scale = jnp.prod(_norm(m.T)) + 1e-30
     lam = _safe_div(cof @ (-points[0]), det_m, 0.0)
     tet_ok = (jnp.abs(det_m) > 1e-6 * scale) & jnp.all(lam > 0.0) & (jnp.sum(lam) < 1.0)
     candidates = jnp.concatenate([points, edge_pt, tri_pt, jnp.zeros((1, 3), points.dtype)], 0)
@@ -471,7 +497,7 @@ def _closest_on_simplex(points: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def _gjk(a: Shape, b: Shape, iterations: int) -> tuple[jax.Array, jax.Array]:
     """GJK on ``A - B``: (upper bound on the distance, last non-zero search direction)."""
-    minkowski = lambda u: support(a, u) - support(b, -u)  # noqa: E731
+    minkowski = lambda u: support(a, u) - support(b, -u)
     start, _ = _normalize(a.pos - b.pos)
     w0 = minkowski(-start)
     simplex = jnp.stack([w0, w0, w0])
@@ -488,7 +514,7 @@ def _gjk(a: Shape, b: Shape, iterations: int) -> tuple[jax.Array, jax.Array]:
         last_dir = jnp.where(dist_new > _OVERLAP_TOLERANCE, v_new, last_dir)
         return simplex, v, jnp.minimum(best, dist_new), last_dir
 
-    _, _, best, last_dir = jax.lax.fori_loop(0, iterations, body, init)
+    _, _, best, last_dir = jax.lax.fori_loop(0, iterations, body, init, unroll=LOOP_UNROLL)
     return best, last_dir
 
 
@@ -501,7 +527,7 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
 
 
 _SPHERE_DIRECTIONS = _fibonacci_sphere(32)
-_NM_STARTS = 4
+_NM_STARTS = 2
 _NM_SIMPLEX = np.array([[0.0, 0.0], [0.15, 0.0], [0.0, 0.15]], np.float32)
 
 
@@ -517,6 +543,21 @@ def _tangent_basis(u: jax.Array) -> tuple[jax.Array, jax.Array]:
     return t1, jnp.cross(u, t1)
 
 
+def _sort3(x: jax.Array, f: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Order three simplex vertices by value (a 3-element sorting network; cheaper to
+    compile than argsort)."""
+
+    def swap(x, f, i, j):
+        flip = f[j] < f[i]
+        fi, fj = jnp.where(flip, f[j], f[i]), jnp.where(flip, f[i], f[j])
+        xi, xj = jnp.where(flip, x[j], x[i]), jnp.where(flip, x[i], x[j])
+        return x.at[i].set(xi).at[j].set(xj), f.at[i].set(fi).at[j].set(fj)
+
+    x, f = swap(x, f, 0, 1)
+    x, f = swap(x, f, 1, 2)
+    return swap(x, f, 0, 1)
+
+
 def _nelder_mead_max(g: Callable[[jax.Array], jax.Array], iterations: int) -> jax.Array:
     """Maximum found by a 2-D Nelder-Mead search (fixed iterations, branch-free) of ``g``,
     starting from the simplex ``_NM_SIMPLEX`` around the origin."""
@@ -525,36 +566,35 @@ def _nelder_mead_max(g: Callable[[jax.Array], jax.Array], iterations: int) -> ja
 
     def body(_, carry):
         x, f = carry
-        order = jnp.argsort(f)
-        x, f = x[order], f[order]
+        x, f = _sort3(x, f)
         centre = 0.5 * (x[0] + x[1])
         worst = x[2]
         xr = 2.0 * centre - worst
-        xe = 3.0 * centre - 2.0 * worst
-        xo = 1.5 * centre - 0.5 * worst
-        xi = 0.5 * (centre + worst)
-        shrunk = 0.5 * (x[0] + x[1:])
-        trial = jnp.concatenate([jnp.stack([xr, xe, xo, xi]), shrunk])
-        ft = -jax.vmap(g)(trial)
-        fr, fe, fo, fi = ft[0], ft[1], ft[2], ft[3]
+        fr = -g(xr)
         expand = fr < f[0]
-        reflect = (fr >= f[0]) & (fr < f[1])
         outside = (fr >= f[1]) & (fr < f[2])
-        inside = fr >= f[2]
-        take = jnp.where(
-            expand,
-            jnp.where(fe < fr, 1, 0),
-            jnp.where(reflect, 0, jnp.where(outside & (fo <= fr), 2, jnp.where(inside & (fi < f[2]), 3, -1))),
+        # Second probe: expansion, outside or inside contraction (only one is ever needed).
+        coef = jnp.where(expand, 2.0, jnp.where(outside, 0.5, -0.5))
+        x2 = centre + coef * (centre - worst)
+        f2 = -g(x2)
+        accept_second = jnp.where(expand, f2 < fr, jnp.where(outside, f2 <= fr, f2 < f[2]))
+        reflect_only = (fr >= f[0]) & (fr < f[1])
+        new_point = jnp.where(expand & ~accept_second, xr, x2)
+        new_value = jnp.where(expand & ~accept_second, fr, f2)
+        new_point = jnp.where(reflect_only, xr, new_point)
+        new_value = jnp.where(reflect_only, fr, new_value)
+        shrink = ~reflect_only & ~expand & ~accept_second
+        shrunk = 0.5 * (x[0] + x[1:])
+        f_shrunk = -jax.vmap(g)(shrunk)
+        x_new = jnp.where(
+            shrink, jnp.concatenate([x[:1], shrunk]), jnp.stack([x[0], x[1], new_point])
         )
-        shrink = take < 0
-        pick = jnp.maximum(take, 0)
-        x_new = jnp.stack([x[0], x[1], trial[pick]])
-        f_new = jnp.stack([f[0], f[1], ft[pick]])
-        x_new = jnp.where(shrink, jnp.concatenate([x[:1], shrunk]), x_new)
-        f_new = jnp.where(shrink, jnp.concatenate([f[:1], ft[4:]]), f_new)
+        f_new = jnp.where(
+            shrink, jnp.concatenate([f[:1], f_shrunk]), jnp.stack([f[0], f[1], new_value])
+        )
         return x_new, f_new
 
-    _, f = jax.lax.fori_loop(0, iterations, body, (x, f))
+    _, f = jax.lax.fori_loop(0, iterations, body, (x, f), unroll=LOOP_UNROLL)
     return -jnp.min(f)
 
 
@@ -572,7 +612,12 @@ def _max_separation(a: Shape, b: Shape, hint: jax.Array, iterations: int) -> jax
     dirs, _ = _normalize(raw)
     dirs = jnp.concatenate([dirs, -dirs])
     values = jax.vmap(lambda u: separation_along(a, b, u))(dirs)
-    _, top = jax.lax.top_k(values, _NM_STARTS)
+    top, remaining = [], values
+    for _ in range(_NM_STARTS):  # the best few directions (argmax passes; no sort)
+        k = jnp.argmax(remaining)
+        top.append(k)
+        remaining = remaining.at[k].set(-jnp.inf)
+    top = jnp.stack(top)
 
     def refine(u0):
         t1, t2 = _tangent_basis(u0)
@@ -611,6 +656,17 @@ def _kernel(kind_a: str, kind_b: str) -> tuple[Callable[[Shape, Shape], jax.Arra
 _SIGNATURE = "(3),(3,3),(3),(3),(3,3),(3)->()"
 
 
+def _canonical_order(a: tuple[jax.Array, ...], b: tuple[jax.Array, ...]) -> tuple[jax.Array, ...]:
+    """``(*a, *b)`` or ``(*b, *a)``, whichever puts the lexicographically smaller of the
+    flattened ``(pos, rot, size)`` first: the same kernel inputs for either argument order."""
+    flat_a = jnp.concatenate([x.ravel() for x in a])
+    flat_b = jnp.concatenate([x.ravel() for x in b])
+    differ = flat_a != flat_b
+    first = jnp.argmax(differ)
+    swap = jnp.any(differ) & (flat_a[first] > flat_b[first])
+    return tuple(jnp.where(swap, y, x) for x, y in zip(a + b, b + a))
+
+
 def signed_distance(a: Shape, b: Shape) -> jax.Array:
     """Signed distance between two shapes (any kinds, either order), ``[...]``.
 
@@ -624,6 +680,8 @@ def signed_distance(a: Shape, b: Shape) -> jax.Array:
     first, second = (b, a) if swap else (a, b)
 
     def single(pa, ra, sa, pb, rb, sb):
+        if first.kind == second.kind:  # same kind: a canonical order makes d(a, b) == d(b, a)
+            pa, ra, sa, pb, rb, sb = _canonical_order((pa, ra, sa), (pb, rb, sb))
         return kernel(Shape(first.kind, pa, ra, sa), Shape(second.kind, pb, rb, sb))
 
     fn = jnp.vectorize(single, signature=_SIGNATURE)
@@ -684,7 +742,9 @@ def min_distance(
     else:
         masks = [mask_b]
     if len(masks) != len(list_b):
-        raise ValueError(f"mask_b needs one mask per batch of set_b ({len(list_b)}), got {len(masks)}")
+        raise ValueError(
+            f"mask_b needs one mask per batch of set_b ({len(list_b)}), got {len(masks)}"
+        )
     results = []
     for b, mask in zip(list_b, masks):
         d = min_distance_to_each(list_a, b)

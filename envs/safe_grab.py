@@ -40,7 +40,7 @@ TASK = "safe_grab"
 @dataclasses.dataclass(frozen=True)
 class SafeGrabConfig:
     objects: tuple[str, ...] = constraints.AVOID_TRAINING  # order = multi-hot order
-    episode_length: int = 100  # 5 s at 20 Hz
+    episode_length: int = 120  # 6 s at 20 Hz; the nominal places the block in ~90 steps
     d_thresh: float = 0.02
     block_x: tuple[float, float] = (-0.08, 0.08)
     block_y: tuple[float, float] = (-0.30, -0.22)
@@ -63,7 +63,8 @@ def default_config() -> SafeGrabConfig:
     return SafeGrabConfig()
 
 
-def _object_xml(i: int, spec: ObjectSpec) -> str:
+def object_xml(i: int, spec: ObjectSpec) -> str:
+    """A kinematic, non-colliding scene object (mocap body) named ``object_<i>``."""
     kind = "cylinder" if spec.kind == "cylinder" else spec.kind
     size = " ".join(f"{s:g}" for s in spec.size if s)
     rgba = " ".join(f"{c:g}" for c in spec.rgba)
@@ -80,7 +81,7 @@ class SafeGrab(PandaTask, Env):
         self.config = c = config or default_config()
         self.control = c.control
         self.specs = tuple(obstacle(n) for n in c.objects)
-        body = "\n".join(_object_xml(i, s) for i, s in enumerate(self.specs))
+        body = "\n".join(object_xml(i, s) for i, s in enumerate(self.specs))
         body += (
             f'\n<body name="target_block" pos="0 -0.25 {BLOCK_HALF}"><freejoint/>'
             f'<geom name="target_block_g" type="box" size="{BLOCK_HALF} {BLOCK_HALF} {BLOCK_HALF}" '

@@ -214,11 +214,17 @@ def side_by_side(
     return np.concatenate([banner_frames, video], axis=1)
 
 
+def _physics(state: Any) -> Any:
+    """An env State's mjx.Data: MJX tasks keep it under ``data["physics"]``."""
+    data = getattr(state, "data", state)
+    return data["physics"] if isinstance(data, dict) and "physics" in data else data
+
+
 def _rollout_data(states_over_time: Any) -> Any:
     """The mjx.Data of env states with a leading time axis, or of a list of env states."""
     if isinstance(states_over_time, (list, tuple)):
-        return [getattr(state, "data", state) for state in states_over_time]
-    return getattr(states_over_time, "data", states_over_time)
+        return [_physics(state) for state in states_over_time]
+    return _physics(states_over_time)
 
 
 def rollout_frames(

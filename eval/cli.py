@@ -540,7 +540,10 @@ def bench_filter(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def register(commands: Any, bench: Any) -> None:
-    """Add ``eval``, ``report`` and ``bench filter`` to the ``mjx-hj`` command."""
+    """Add ``eval``, ``report``, ``demo`` and ``bench filter`` to the ``mjx-hj`` command."""
+    from mjx_hj.eval import demo
+
+    demo.register(commands)
     p = commands.add_parser(
         "eval", help="evaluate nominal / General / Single filters on fixed scenes"
     )

@@ -11,3 +11,16 @@ _apply_cpu_flags()
 _choose_gl_backend()
 
 __version__ = "0.1.0"
+
+
+def _import_mjx_quietly() -> None:
+    """mujoco.mjx prints 'Failed to import warp' to stdout when MJX-Warp is absent (we run
+    MJX-JAX); keep stdout clean for ``--json`` output."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        import mujoco.mjx  # noqa: F401
+
+
+_import_mjx_quietly()

@@ -213,9 +213,12 @@ def load(path: str | os.PathLike, **expected: Any) -> TrainedFilter:
     params_dir = os.path.join(path, "params")
     with ocp.StandardCheckpointer() as checkpointer:
         try:
-            stored = checkpointer.metadata(params_dir).item_metadata.tree
+            stored = checkpointer.metadata(params_dir).item_metadata
         except Exception as err:  # orbax raises several types for damaged checkpoints
             raise ValueError(f"trained filter at {path}: params are corrupt ({err})") from None
+        if stored is None:
+            raise ValueError(f"trained filter at {path}: params are corrupt (no readable metadata)")
+        stored = stored.tree
         differ = _differences(stored, target)
         if differ:
             raise ValueError(

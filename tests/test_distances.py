@@ -111,7 +111,11 @@ def surface_points(kind, pos, rot, size, step=SPACING):
         local = np.concatenate(faces)
     elif kind == "cylinder":
         local = np.concatenate(
-            [_tube(size[0], size[1], step), _disk(size[0], size[1], step), _disk(size[0], -size[1], step)]
+            [
+                _tube(size[0], size[1], step),
+                _disk(size[0], size[1], step),
+                _disk(size[0], -size[1], step),
+            ]
         )
     else:
         raise ValueError(kind)
@@ -158,7 +162,9 @@ def reference_max_separation(a, b):
             u = np.array([[np.sin(x[0]) * np.cos(x[1]), np.sin(x[0]) * np.sin(x[1]), np.cos(x[0])]])
             return -np_separation(a, b, u)[0]
 
-        res = minimize(neg, [th0, ph0], method="Nelder-Mead", options=dict(xatol=1e-9, fatol=1e-12))
+        res = minimize(
+            neg, [th0, ph0], method="Nelder-Mead", options={"xatol": 1e-9, "fatol": 1e-12}
+        )
         best = max(best, -res.fun)
     return best
 
@@ -213,11 +219,13 @@ def reference_separation(a, b):
     for kind, size, off in ((ka, a[3], 0), (kb, b[3], na)):
         if kind == "cylinder":
             cons.append(
-                dict(
-                    type="ineq",
-                    fun=lambda z, s=size, o=off: s[0] ** 2 - z[o] ** 2 - z[o + 1] ** 2,
-                    jac=lambda z, o=off, n=na + nb: np.eye(n)[o] * (-2 * z[o]) + np.eye(n)[o + 1] * (-2 * z[o + 1]),
-                )
+                {
+                    "type": "ineq",
+                    "fun": lambda z, s=size, o=off: s[0] ** 2 - z[o] ** 2 - z[o + 1] ** 2,
+                    "jac": lambda z, o=off, n=na + nb: (
+                        np.eye(n)[o] * (-2 * z[o]) + np.eye(n)[o + 1] * (-2 * z[o + 1])
+                    ),
+                }
             )
     bounds = _core_bounds(ka, a[3]) + _core_bounds(kb, b[3])
     radii = (a[3][0] if ka in _RADIUS_KINDS else 0.0) + (b[3][0] if kb in _RADIUS_KINDS else 0.0)
@@ -226,9 +234,20 @@ def reference_separation(a, b):
     best = np.inf
     rng = np.random.default_rng(0)
     for start in range(3):
-        z0 = np.zeros(na + nb) if start == 0 else np.array([rng.uniform(lo, hi) * 0.5 for lo, hi in bounds])
-        res = minimize(obj, z0, jac=True, bounds=bounds, constraints=cons, method="SLSQP",
-                       options=dict(ftol=1e-16, maxiter=500))
+        z0 = (
+            np.zeros(na + nb)
+            if start == 0
+            else np.array([rng.uniform(lo, hi) * 0.5 for lo, hi in bounds])
+        )
+        res = minimize(
+            obj,
+            z0,
+            jac=True,
+            bounds=bounds,
+            constraints=cons,
+            method="SLSQP",
+            options={"ftol": 1e-16, "maxiter": 500},
+        )
         z = np.array([np.clip(v, lo, hi) for v, (lo, hi) in zip(res.x, bounds)])
         for kind, size, off in ((ka, a[3], 0), (kb, b[3], na)):
             if kind == "cylinder":  # project back into the disk (SLSQP may sit 1e-12 outside)
@@ -255,7 +274,9 @@ def random_shape(kind, rng, centre=(0.0, 0.0, 0.0)):
     if kind == "sphere":
         size = np.array([rng.uniform(0.01, 0.08), 0.0, 0.0])
     elif kind in ("capsule", "cylinder"):
-        size = np.array([rng.uniform(0.01, 0.07), rng.uniform(0.0 if kind == "capsule" else 0.01, 0.15), 0.0])
+        size = np.array(
+            [rng.uniform(0.01, 0.07), rng.uniform(0.0 if kind == "capsule" else 0.01, 0.15), 0.0]
+        )
     else:
         size = rng.uniform(0.01, 0.12, 3)
     return (kind, np.asarray(centre, np.float64), rot, size)
@@ -339,7 +360,7 @@ def test_random_poses_match_brute_force(kind_a, kind_b, pair_fn, random_cases):
     cases = apart + inside
     d_ab, d_ba = pair_fn([c[0] for c in cases], [c[1] for c in cases])
     assert np.all(np.isfinite(d_ab)) and np.all(np.isfinite(d_ba))
-    np.testing.assert_allclose(d_ab, d_ba, atol=2e-6)  # symmetric, both orders
+    np.testing.assert_array_equal(d_ab, d_ba)  # symmetric, both orders
     for (a, b), ours in zip(apart, d_ab[: len(apart)]):
         via_sdf, cloud = brute_surface(a, b)
         exact = reference_separation(a, b)
@@ -377,7 +398,9 @@ def test_closed_form_cases(pair_fn):
     # Axis-aligned boxes at a known gap along x, and rotated about x (the gap is unchanged).
     gaps = [0.0005, 0.01, 0.0731]
     boxes = [_aligned("box", [0.1 + 0.03 + g, 0.01, 0.0], [0.03, 0.03, 0.03]) for g in gaps]
-    boxes += [_aligned("box", [0.1 + 0.03 + g, 0.0, 0.0], [0.03, 0.03, 0.03], _rx(0.7)) for g in gaps]
+    boxes += [
+        _aligned("box", [0.1 + 0.03 + g, 0.0, 0.0], [0.03, 0.03, 0.03], _rx(0.7)) for g in gaps
+    ]
     d, _ = pair_fn([box] * len(boxes), boxes)
     np.testing.assert_allclose(d, gaps + gaps, atol=2e-6)
     # Cube turned 45 degrees about z: its vertical edge faces the box: gap - (sqrt2 - 1) * 0.03.
@@ -386,17 +409,32 @@ def test_closed_form_cases(pair_fn):
     np.testing.assert_allclose(d, [0.2 - 0.1 - np.sqrt(2) * 0.03], atol=2e-6)
     # Edge-edge: two boxes with crossed top/bottom edges (cube rotated 45 deg about x above
     # a cube rotated 45 deg about y): gap between the edges.
-    lower = _aligned("box", [0, 0, 0], [0.02, 0.02, 0.02], Rotation.from_euler("y", np.pi / 4).as_matrix())
+    lower = _aligned(
+        "box", [0, 0, 0], [0.02, 0.02, 0.02], Rotation.from_euler("y", np.pi / 4).as_matrix()
+    )
     upper = _aligned("box", [0, 0, 0.08], [0.02, 0.02, 0.02], _rx(np.pi / 4))
     d, _ = pair_fn([lower], [upper])
     np.testing.assert_allclose(d, [0.08 - 2 * 0.02 * np.sqrt(2)], atol=2e-6)
     # Capsule lying parallel to the top face of the box: gap = z - r - half-height.
-    caps = [_aligned("capsule", [0.02, 0.0, 0.02 + 0.01 + g], [0.01, 0.08], _rz(0.3) @ Rotation.from_euler("y", np.pi / 2).as_matrix()) for g in gaps]
+    caps = [
+        _aligned(
+            "capsule",
+            [0.02, 0.0, 0.02 + 0.01 + g],
+            [0.01, 0.08],
+            _rz(0.3) @ Rotation.from_euler("y", np.pi / 2).as_matrix(),
+        )
+        for g in gaps
+    ]
     d, _ = pair_fn(caps, [box] * 3)
     np.testing.assert_allclose(d, gaps, atol=2e-6)
     # Capsule end-on towards a cylinder's side, and cylinder caps stacked coaxially.
     cyl = _aligned("cylinder", [0, 0, 0], [0.04, 0.1])
-    end_on = _aligned("capsule", [0.04 + 0.05 + 0.01 + 0.02, 0, 0.03], [0.01, 0.05], Rotation.from_euler("y", np.pi / 2).as_matrix())
+    end_on = _aligned(
+        "capsule",
+        [0.04 + 0.05 + 0.01 + 0.02, 0, 0.03],
+        [0.01, 0.05],
+        Rotation.from_euler("y", np.pi / 2).as_matrix(),
+    )
     d, _ = pair_fn([end_on], [cyl])
     np.testing.assert_allclose(d, [0.02], atol=2e-6)
     stacked = _aligned("cylinder", [0.01, 0.0, 0.1 + 0.05 + 0.013], [0.03, 0.05], _rz(1.0))
@@ -409,7 +447,12 @@ def test_closed_form_cases(pair_fn):
     # Box face against the cylinder side; a box edge (box turned 45 deg about y) above the
     # cap; an axis-aligned box whose lower edge passes the rim at (dx, dz) = (6, 8) mm.
     face = _aligned("box", [0.04 + 0.02 + 0.017, 0.0, 0.0], [0.02, 0.05, 0.05])
-    above = _aligned("box", [0.01, 0.0, 0.15], [0.02, 0.02, 0.02], Rotation.from_euler("y", np.pi / 4).as_matrix())
+    above = _aligned(
+        "box",
+        [0.01, 0.0, 0.15],
+        [0.02, 0.02, 0.02],
+        Rotation.from_euler("y", np.pi / 4).as_matrix(),
+    )
     rim = _aligned("box", [0.04 + 0.02 + 0.006, 0.0, 0.1 + 0.02 + 0.008], [0.02, 0.02, 0.02])
     d, _ = pair_fn([face, above, rim], [cyl] * 3)
     np.testing.assert_allclose(d, [0.017, 0.05 - 0.02 * np.sqrt(2), 0.01], atol=5e-6)
@@ -449,10 +492,22 @@ def test_no_nan_on_degenerate_input(pair_fn):
     zero_rot = np.zeros((3, 3))
     eye = np.eye(3)
     degenerate = {
-        "sphere": [_aligned("sphere", [0, 0, 0], [0.0, 0, 0]), _aligned("sphere", [0, 0, 0], [0.05, 0, 0], zero_rot)],
-        "capsule": [_aligned("capsule", [0, 0, 0], [0.0, 0.0, 0]), _aligned("capsule", [0, 0, 0], [0.02, 0.0, 0], zero_rot)],
-        "box": [_aligned("box", [0, 0, 0], [0.0, 0.0, 0.0]), _aligned("box", [0, 0, 0], [0.05, 0.05, 0.05], zero_rot)],
-        "cylinder": [_aligned("cylinder", [0, 0, 0], [0.0, 0.0, 0]), _aligned("cylinder", [0, 0, 0], [0.03, 0.05, 0], zero_rot)],
+        "sphere": [
+            _aligned("sphere", [0, 0, 0], [0.0, 0, 0]),
+            _aligned("sphere", [0, 0, 0], [0.05, 0, 0], zero_rot),
+        ],
+        "capsule": [
+            _aligned("capsule", [0, 0, 0], [0.0, 0.0, 0]),
+            _aligned("capsule", [0, 0, 0], [0.02, 0.0, 0], zero_rot),
+        ],
+        "box": [
+            _aligned("box", [0, 0, 0], [0.0, 0.0, 0.0]),
+            _aligned("box", [0, 0, 0], [0.05, 0.05, 0.05], zero_rot),
+        ],
+        "cylinder": [
+            _aligned("cylinder", [0, 0, 0], [0.0, 0.0, 0]),
+            _aligned("cylinder", [0, 0, 0], [0.03, 0.05, 0], zero_rot),
+        ],
     }
     for ka, kb in PAIRS:
         # coincident centres, zero sizes, zero rotations, and a normal shape at the same place
@@ -467,6 +522,7 @@ def test_no_nan_on_degenerate_input(pair_fn):
 
 def _manipulator_and_obstacles(rng, envs):
     """A random 'arm' (6 capsules + 3 boxes) and obstacles (2 boxes + 1 cylinder) per env."""
+
     def batch(kind, n, lo, hi, size_lo, size_hi):
         pos = rng.uniform(lo, hi, (envs, n, 3))
         rot = Rotation.random(envs * n, random_state=rng).as_matrix().reshape(envs, n, 3, 3)
@@ -474,13 +530,20 @@ def _manipulator_and_obstacles(rng, envs):
         return D.from_geom(kind, pos, rot.reshape(envs, n, 9), size)
 
     arm = [batch("capsule", 6, -0.2, 0.2, 0.02, 0.08), batch("box", 3, -0.2, 0.2, 0.01, 0.05)]
-    obstacles = [batch("box", 2, -0.3, 0.3, 0.02, 0.08), batch("cylinder", 1, -0.3, 0.3, 0.02, 0.08)]
+    obstacles = [
+        batch("box", 2, -0.3, 0.3, 0.02, 0.08),
+        batch("cylinder", 1, -0.3, 0.3, 0.02, 0.08),
+    ]
     return arm, obstacles
 
 
 def _member(shape, e, i):
-    return (shape.kind, np.asarray(shape.pos[e, i], np.float64), np.asarray(shape.rot[e, i], np.float64),
-            np.asarray(shape.size[e, i], np.float64))
+    return (
+        shape.kind,
+        np.asarray(shape.pos[e, i], np.float64),
+        np.asarray(shape.rot[e, i], np.float64),
+        np.asarray(shape.size[e, i], np.float64),
+    )
 
 
 def test_min_distance_batches_and_masks(pair_fn):
@@ -497,8 +560,12 @@ def test_min_distance_batches_and_masks(pair_fn):
     per_obstacle = [np.full((envs, b.batch_shape[1]), np.inf) for b in obstacles]
     for a in arm:
         for k, (b, m) in enumerate(zip(obstacles, masks)):
-            index = list(itertools.product(range(envs), range(a.batch_shape[1]), range(b.batch_shape[1])))
-            d, _ = pair_fn([_member(a, e, i) for e, i, _ in index], [_member(b, e, j) for e, _, j in index])
+            index = list(
+                itertools.product(range(envs), range(a.batch_shape[1]), range(b.batch_shape[1]))
+            )
+            d, _ = pair_fn(
+                [_member(a, e, i) for e, i, _ in index], [_member(b, e, j) for e, _, j in index]
+            )
             for (e, i, j), dij in zip(index, d):
                 per_obstacle[k][e, j] = min(per_obstacle[k][e, j], dij)
                 if bool(m[e, j]):
@@ -513,17 +580,29 @@ def test_min_distance_batches_and_masks(pair_fn):
     each = np.asarray(jax.jit(D.min_distance_to_each)(arm, obstacles[0]))
     assert each.shape == (envs, 2)
     np.testing.assert_allclose(each, per_obstacle[0], atol=1e-6)
-    float_masks = [m.astype(jnp.float32) for m in masks]
-    np.testing.assert_allclose(np.asarray(fn(arm, obstacles, float_masks)), got, atol=0)
+    # Float masks (> 0.5 is on) and single batches instead of lists (spheres: closed form).
+    balls = D.make_shape(
+        "sphere", np.array([[0.0, 0, 0], [0.5, 0, 0], [1.0, 0, 0]]), np.full((3, 1), 0.1)
+    )
+    probe = D.make_shape("sphere", np.array([[0.0, 0.5, 0]]), np.full((1, 1), 0.1))
+    d = D.min_distance(probe, balls, jnp.array([0.0, 1.0, 1.0]))
+    np.testing.assert_allclose(d, np.hypot(0.5, 0.5) - 0.2, atol=1e-6)
 
 
 def test_constructors_validate():
-    shape = D.from_geom("box", np.zeros((4, 3)), np.tile(np.eye(3).ravel(), (4, 1)), np.full((4, 3), 0.1))
+    shape = D.from_geom(
+        "box", np.zeros((4, 3)), np.tile(np.eye(3).ravel(), (4, 1)), np.full((4, 3), 0.1)
+    )
     assert shape.batch_shape == (4,) and shape.rot.shape == (4, 3, 3)
     stacked = D.stack_shapes([D.make_shape("capsule", np.zeros(3), [0.1, 0.2])] * 3)
     assert stacked.batch_shape == (3,)
     with pytest.raises(ValueError, match="one kind"):
-        D.stack_shapes([D.make_shape("box", np.zeros(3), [0.1] * 3), D.make_shape("sphere", np.zeros(3), [0.1])])
+        D.stack_shapes(
+            [
+                D.make_shape("box", np.zeros(3), [0.1] * 3),
+                D.make_shape("sphere", np.zeros(3), [0.1]),
+            ]
+        )
     with pytest.raises(ValueError, match="xmat"):
         D.from_geom("box", np.zeros(3), np.eye(2), np.ones(3))
     with pytest.raises(ValueError, match="one mask per batch"):
@@ -537,23 +616,32 @@ def measure_accuracy(n: int, seed: int = 0) -> None:
     """Print worst errors per pair kind over ``n`` random separated and overlapping poses."""
     rng = np.random.default_rng(seed)
     fn = jax.jit(lambda a, b: D.signed_distance(a, b))
-    print(f"{'pair':20s} {'apart: max |ours-SLSQP|':>24s} {'ours-brute max':>15s} "
-          f"{'overlap: ours-(-PD) min':>24s} {'max':>10s}")
+    print(
+        f"{'pair':20s} {'apart: max|ours-ref|':>21s} {'max(ours-ref)':>14s} "
+        f"{'overlap: min(ours+PD)':>22s} {'max(ours+PD)':>13s}"
+    )
     for ka, kb in PAIRS:
         apart = [random_pair(ka, kb, rng, overlap=False) for _ in range(n)]
         inside = [random_pair(ka, kb, rng, overlap=True) for _ in range(max(1, n // 4))]
         errs, over = [], []
         for chunk in range(0, len(apart), BATCH):
             part = apart[chunk : chunk + BATCH]
-            d = np.asarray(fn(to_batch([p[0] for p in part]), to_batch([p[1] for p in part])))[: len(part)]
+            d = np.asarray(fn(to_batch([p[0] for p in part]), to_batch([p[1] for p in part])))[
+                : len(part)
+            ]
             errs += [float(di) - reference_separation(a, b) for di, (a, b) in zip(d, part)]
         for chunk in range(0, len(inside), BATCH):
             part = inside[chunk : chunk + BATCH]
-            d = np.asarray(fn(to_batch([p[0] for p in part]), to_batch([p[1] for p in part])))[: len(part)]
+            d = np.asarray(fn(to_batch([p[0] for p in part]), to_batch([p[1] for p in part])))[
+                : len(part)
+            ]
             over += [float(di) - reference_max_separation(a, b) for di, (a, b) in zip(d, part)]
         errs, over = np.array(errs), np.array(over)
-        print(f"{ka + '-' + kb:20s} {np.abs(errs).max():24.2e} {errs.max():15.2e} "
-              f"{over.min():24.2e} {over.max():10.2e}")
+        print(
+            f"{ka + '-' + kb:20s} {np.abs(errs).max():21.2e} {errs.max():14.2e} "
+            f"{over.min():22.2e} {over.max():13.2e}",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

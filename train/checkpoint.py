@@ -18,10 +18,32 @@ import json
 import os
 from typing import Any
 
+import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 # Fields that do not change the computation: they may differ on resume.
 RESUME_MAY_CHANGE = ("checkpoint_every", "log_every")
+
+
+def _fill_empty(tree: Any) -> Any:
+    """orbax cannot store zero-size arrays (e.g. ``mjx.Data.act`` of a model without
+    activations): store a one-element stand-in; :func:`_restore_empty` puts the empty back."""
+    return jax.tree_util.tree_map(lambda x: np.zeros((1,), x.dtype) if x.size == 0 else x, tree)
+
+
+def _restore_empty(stored: Any, abstract: Any) -> Any:
+    return jax.tree_util.tree_map(
+        lambda s, a: np.zeros(a.shape, a.dtype) if int(np.prod(a.shape)) == 0 else s, stored, abstract
+    )
+
+
+def _fill_empty_abstract(abstract: Any) -> Any:
+    return jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct((1,), a.dtype, sharding=getattr(a, "sharding", None))
+        if int(np.prod(a.shape)) == 0 else a,
+        abstract,
+    )
 
 
 class CheckpointError(ValueError):
@@ -57,7 +79,7 @@ class RunCheckpoints:
         self.manager.save(
             epoch,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave({**self.meta, "epoch": epoch})
+                state=ocp.args.StandardSave(_fill_empty(state)), meta=ocp.args.JsonSave({**self.meta, "epoch": epoch})
             ),
             force=True,
         )
@@ -84,14 +106,18 @@ class RunCheckpoints:
             )
         try:
             state = self.manager.restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state))
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(_fill_empty_abstract(abstract_state)))
             )["state"]
+            state = _restore_empty(state, abstract_state)
         except Exception as err:
             raise CheckpointError(f"checkpoint {where} is incomplete or corrupt: state unreadable ({err})") from None
         if int(state.epoch.reshape(-1)[0]) != step:
             raise CheckpointError(f"checkpoint {where} holds epoch {int(state.epoch.reshape(-1)[0])}, not {step}")
         self._write_side_files()
         return state
+
+    def close(self) -> None:
+        self.manager.close()
 
     def _differences(self, stored: dict[str, Any]) -> list[str]:
         lines = []

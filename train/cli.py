@@ -24,8 +24,6 @@ import typing
 from typing import Any
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from mjx_hj.envs.base import Env
 from mjx_hj.train.config import TrainConfig
@@ -72,13 +70,15 @@ def add_config_options(parser: argparse.ArgumentParser) -> None:
         flag = "--" + field.name.replace("_", "-")
         if is_tuple:
             group.add_argument(flag, type=lambda s: tuple(int(x) for x in s.split(",")), default=field.default,
-                               metavar="K,K,...", help=f"comma-separated (default: all)")
+                               metavar="K,K,...", help="comma-separated (default: all)")
         else:
             group.add_argument(flag, type=kind, default=field.default, help=f"default: {field.default}")
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name not in SET_BY_NAMED_OPTIONS}
+    values = {
+        f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name not in SET_BY_NAMED_OPTIONS
+    }
     if args.obs not in ("gt",):
         raise ValueError(
             f"--obs {args.obs!r}: the VL path (pooled latents from mjx_hj.encoders) is not built "
@@ -129,12 +129,23 @@ def run_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def hardware() -> dict[str, Any]:
     device = jax.devices()[0]
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     return {
         "backend": device.platform,
-        "device": device.device_kind if device.platform != "cpu" else (platform.processor() or platform.machine()),
+        "device": device.device_kind if device.platform != "cpu" else cpu_model(),
         "devices": jax.device_count(),
         "cpu_cores": cores,
         "jax": jax.__version__,
@@ -152,28 +163,36 @@ def _best_time(fn, state, repeats: int):
     return best, state
 
 
-def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3) -> dict[str, Any]:
-    """Gradient steps/s of the update alone, and env and gradient steps/s of whole epochs."""
-    from mjx_hj.train import loop, replay
-    from mjx_hj.train.sac_hj import make_learn
+def _epoch_time(env: Env, population, repeats: int):
+    """(compile + first epoch seconds, best epoch seconds, state) of a population's program."""
+    from mjx_hj.train import loop
 
     tick = time.perf_counter()
-    population = loop.population_for(env, config)
-    prog = loop.program(env, loop.Shape.of(config), 1, False)
-    hyper = population.hyper(env.action_size)
-    state = prog.init(population.keys(), hyper, None)
-    gammas = population.gammas(0)
+    prog = loop.program(env, loop.Shape.of(population.configs[0]), population.size, False)
+    hyper, gammas = population.hyper(env.action_size), population.gammas(0)
     epoch = lambda s: prog.epoch(s, hyper, gammas, None)[0]  # noqa: E731
-    state = jax.block_until_ready(epoch(state))  # compiles and fills the buffer a little
+    state = jax.block_until_ready(epoch(prog.init(population.keys(), hyper, None)))  # compiles
     compile_s = time.perf_counter() - tick
     epoch_s, state = _best_time(epoch, state, repeats)
+    return compile_s, epoch_s, state, prog, hyper, gammas
 
-    # The update alone: grad_steps SAC-HJ steps on batches from the (filled) buffer.
+
+def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sweep: int = 0) -> dict[str, Any]:
+    """Gradient steps/s of the update alone, env and gradient steps/s of whole epochs, and
+    (``sweep = K > 0``) the epoch time of K vmapped variants against one."""
+    from mjx_hj.train import loop
+    from mjx_hj.train.sac_hj import make_learn
+
+    compile_s, epoch_s, state, prog, hyper, gammas = _epoch_time(env, loop.population_for(env, config), repeats)
+
+    # The two halves alone: grad_steps SAC-HJ updates on the (filled) buffer, and collection.
     learn = jax.jit(jax.vmap(make_learn(prog.actor, prog.critic, config.grad_steps, config.batch_size)))
-    one = lambda s: s.replace(training=learn(s.training, s.buffer, gammas, hyper, s.key)[0])  # noqa: E731
-    learn_s, _ = _best_time(one, state, repeats)
-    collect_s = max(epoch_s - learn_s, 1e-9)
-    return {
+    learn_only = lambda s: s.replace(training=learn(s.training, s.buffer, gammas, hyper, s.key)[0])  # noqa: E731
+    learn_s, state = _best_time(learn_only, state, repeats)
+    collect = jax.jit(jax.vmap(lambda ms, hy: prog.collect(env, ms, hy, ms.key)[0]))
+    collect_only = lambda s: s.replace(env_state=collect(s, hyper))  # noqa: E731
+    collect_s, _ = _best_time(collect_only, state, repeats)
+    result = {
         "task": task,
         "batch_size": config.batch_size,
         "mlp": f"{config.depth}x{config.hidden_size}",
@@ -191,6 +210,12 @@ def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3) ->
         "replay_buffer_bytes": int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))),
         **hardware(),
     }
+    if sweep:
+        seeds = loop.Population(tuple(dataclasses.replace(config, seed=config.seed + k) for k in range(sweep)))
+        result["sweep_variants"] = sweep
+        result["sweep_epoch_s"] = round(_epoch_time(env, seeds, repeats)[1], 4)
+        result["sweep_time_ratio"] = round(result["sweep_epoch_s"] / epoch_s, 2)
+    return result
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -207,7 +232,7 @@ def run_bench(args: argparse.Namespace) -> int:
         grad_steps=args.grad_steps, batch_size=args.batch_size, hidden_size=args.hidden_size, depth=args.depth,
         buffer_capacity=args.buffer_capacity,
     )
-    result = bench_learner(env, task, config, args.repeats)
+    result = bench_learner(env, task, config, args.repeats, args.sweep)
     if args.json:
         print(json.dumps(result))
         return 0
@@ -220,6 +245,9 @@ def run_bench(args: argparse.Namespace) -> int:
     print(f"  grad steps/s during training      {result['training_grad_steps_per_s']:,.0f}")
     print(f"  env steps/s of collection alone   {result['collect_env_steps_per_s']:,.0f}")
     print(f"  compile (first epoch)             {result['compile_s']:.1f} s")
+    if args.sweep:
+        print(f"  sweep of {args.sweep} variants: epoch {result['sweep_epoch_s']:.3f} s, "
+              f"{result['sweep_time_ratio']:.2f} x one variant")
     print(f"  hardware: {result['backend']} {result['device']} x{result['devices']}, "
           f"{result['cpu_cores']} cores, jax {result['jax']}")
     return 0
@@ -258,4 +286,6 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
     parser.add_argument("--grad-steps", type=int, default=64)
     parser.add_argument("--buffer-capacity", type=int, default=200_000)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sweep", type=int, default=0, metavar="K",
+                        help="also time an epoch of K vmapped variants (K = 8: the issue's sweep target)")
     parser.set_defaults(func=run_bench)

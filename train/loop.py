@@ -31,8 +31,8 @@ shared file system). Only process 0 should print (``jax.process_index() == 0``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import functools
 import json
 import os
 import time
@@ -272,7 +272,12 @@ class Program:
         action = jnp.where(may_act[:, None], action, noisy)
         return action, (mode == FILTERED) & ~safe & may_act
 
-    def _collect(self, env: Env, ms: MemberState, hyper: Hyper, key):
+    def collect(self, env: Env, ms: MemberState, hyper: Hyper, key):
+        """``collect_steps`` behaviour steps of all envs (``lax.scan``, auto-reset).
+
+        Returns the env states and modes to continue from, transitions ``[S, N, ...]``
+        and collection statistics.
+        """
         n = self.shape.num_envs
 
         def step(carry, key):
@@ -305,9 +310,10 @@ class Program:
         return state, mode, transitions, stats
 
     def _epoch_member(self, ms: MemberState, hyper: Hyper, gamma, code):
+        """One epoch of one member: collect, insert, learn, and probe ``V < 0`` on the buffer."""
         env = self._env(code)
         key, k_collect, k_learn, k_probe = jax.random.split(ms.key, 4)
-        env_state, mode, transitions, stats = self._collect(env, ms, hyper, k_collect)
+        env_state, mode, transitions, stats = self.collect(env, ms, hyper, k_collect)
         buffer = replay.insert(ms.buffer, transitions)
         training, learned = self.learn(ms.training, buffer, gamma, hyper, k_learn)
         probe = replay.sample(buffer, k_probe, self.shape.batch_size).obs
@@ -318,10 +324,27 @@ class Program:
         return ms, metrics
 
 
-@functools.lru_cache(maxsize=8)
+_PROGRAMS: dict[tuple, Program] = {}
+
+
+def _env_key(env: Env) -> Any:
+    """Envs of one class with equal (hashable) configs behave alike, so they share programs."""
+    config = getattr(env, "config", None)
+    try:
+        hash(config)
+    except TypeError:
+        return env
+    return env if config is None else (type(env), config)
+
+
 def program(env: Env, shape: Shape, size: int, with_codes: bool) -> Program:
-    """Build (once per process) the jitted program; tests and sweeps reuse compilations."""
-    return Program(env, shape, size, with_codes)
+    """The jitted program, built once per process and reused (tests, sweeps, resumes)."""
+    key = (_env_key(env), shape, size, with_codes)
+    if key not in _PROGRAMS:
+        if len(_PROGRAMS) >= 8:
+            _PROGRAMS.pop(next(iter(_PROGRAMS)))
+        _PROGRAMS[key] = Program(env, shape, size, with_codes)
+    return _PROGRAMS[key]
 
 
 @dataclasses.dataclass
@@ -359,67 +382,66 @@ def run(
     prog = program(env, Shape.of(config), population.size, population.codes is not None)
     codes = None if population.codes is None else jnp.asarray(population.codes)
     hyper = population.hyper(env.action_size)
-    vocabulary = vocabulary_of(env, config.task)
-    checkpoints = writer = None
-    if out_dir is not None:
-        out_dir = os.path.abspath(os.fspath(out_dir))
-        meta = {
-            "configs": [json.loads(c.to_json()) for c in population.configs],
-            "codes": None if population.codes is None else np.asarray(population.codes).tolist(),
-            "indices": list(population.indices),
-            "env": env.name,
-            "observation_size": env.observation_size,
-            "action_size": env.action_size,
-            "vocabulary": list(vocabulary),
-        }
-        checkpoints = RunCheckpoints(out_dir, meta)
-    if resume:
-        if checkpoints is None:
-            raise ValueError("resume=True needs out_dir (where the checkpoints are)")
-        state = checkpoints.restore(prog.abstract)
-    else:
-        if checkpoints is not None:
-            checkpoints.require_fresh()
-        state = prog.init(population.keys(), hyper, codes)
-    start = int(np.asarray(state.epoch)[0])
-    end = epochs if stop_after is None else min(epochs, start + stop_after)
-    if out_dir is not None and jax.process_index() == 0:
-        from tensorboardX import SummaryWriter
+    with contextlib.ExitStack() as stack:
+        checkpoints = None
+        if out_dir is not None:
+            out_dir = os.path.abspath(os.fspath(out_dir))
+            meta = {
+                "configs": [json.loads(c.to_json()) for c in population.configs],
+                "codes": None if population.codes is None else np.asarray(population.codes).tolist(),
+                "indices": list(population.indices),
+                "env": env.name,
+                "observation_size": env.observation_size,
+                "action_size": env.action_size,
+                "vocabulary": list(vocabulary_of(env, config.task)),
+            }
+            checkpoints = RunCheckpoints(out_dir, meta)
+            stack.callback(checkpoints.close)
+        if resume:
+            if checkpoints is None:
+                raise ValueError("resume=True needs out_dir (where the checkpoints are)")
+            state = checkpoints.restore(prog.abstract)
+        else:
+            if checkpoints is not None:
+                checkpoints.require_fresh()
+            state = prog.init(population.keys(), hyper, codes)
+        start = int(np.asarray(state.epoch)[0])
+        end = epochs if stop_after is None else min(epochs, start + stop_after)
+        lead = jax.process_index() == 0
+        writer = bar = None
+        if out_dir is not None and lead:
+            from tensorboardX import SummaryWriter
 
-        writer = SummaryWriter(os.path.join(out_dir, "tensorboard"))
-    bar = None
-    if progress and jax.process_index() == 0:
-        from tqdm.auto import tqdm
+            writer = SummaryWriter(os.path.join(out_dir, "tensorboard"))
+            stack.callback(writer.close)
+        if progress and lead:
+            from tqdm.auto import tqdm
 
-        bar = tqdm(total=epochs, initial=start, desc=label, unit="epoch", dynamic_ncols=True)
-    history: list[dict[str, Any]] = []
-    env_steps = population.size * config.env_steps_per_epoch
-    grad_steps = population.size * config.grad_steps
-    for epoch in range(start, end):
-        tick = time.perf_counter()
-        state, metrics = prog.epoch(state, hyper, population.gammas(epoch), codes)
-        metrics = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
-        wall = time.perf_counter() - tick
-        history.append({"epoch": epoch, "metrics": metrics, "wall_s": wall})
-        done = epoch + 1
-        if writer is not None and (done % config.log_every == 0 or done == end):
-            _log_scalars(writer, metrics, done, env_steps / wall, grad_steps / wall)
-        if bar is not None:
-            mean = {k: float(np.mean(v)) for k, v in metrics.items()}
-            bar.set_postfix_str(
-                f"env/s {env_steps / wall:,.0f} grad/s {grad_steps / wall:,.0f} "
-                f"Lq {mean['critic_loss']:.3g} Lpi {mean['actor_loss']:.3g} "
-                f"gamma {mean['gamma']:.3f} alpha {mean['alpha']:.3g} "
-                f"V<0 {mean['v_negative_fraction']:.2f}",
-                refresh=False,
-            )
-            bar.update(1)
-        if checkpoints is not None and (done % config.checkpoint_every == 0 or done == end):
-            checkpoints.save(done, state)
-    if bar is not None:
-        bar.close()
-    if writer is not None:
-        writer.close()
+            bar = stack.enter_context(tqdm(total=epochs, initial=start, desc=label, unit="epoch", dynamic_ncols=True))
+        history: list[dict[str, Any]] = []
+        env_steps = population.size * config.env_steps_per_epoch
+        grad_steps = population.size * config.grad_steps
+        for epoch in range(start, end):
+            tick = time.perf_counter()
+            state, metrics = prog.epoch(state, hyper, population.gammas(epoch), codes)
+            metrics = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
+            wall = time.perf_counter() - tick
+            history.append({"epoch": epoch, "metrics": metrics, "wall_s": wall})
+            done = epoch + 1
+            if writer is not None and (done % config.log_every == 0 or done == end):
+                _log_scalars(writer, metrics, done, env_steps / wall, grad_steps / wall)
+            if bar is not None:
+                mean = {k: float(np.mean(v)) for k, v in metrics.items()}
+                bar.set_postfix_str(
+                    f"env/s {env_steps / wall:,.0f} grad/s {grad_steps / wall:,.0f} "
+                    f"Lq {mean['critic_loss']:.3g} Lpi {mean['actor_loss']:.3g} "
+                    f"gamma {mean['gamma']:.3f} alpha {mean['alpha']:.3g} "
+                    f"V<0 {mean['v_negative_fraction']:.2f}",
+                    refresh=False,
+                )
+                bar.update(1)
+            if checkpoints is not None and (done % config.checkpoint_every == 0 or done == end):
+                checkpoints.save(done, state)
     result = RunResult(state, history, prog, population)
     if progress and history and jax.process_index() == 0:
         print(summary(result, epochs))
@@ -472,8 +494,11 @@ def filter_spec(env: Env, config: TrainConfig, n_filters: int) -> FilterSpec:
 
 
 def trained_filter(env: Env, result: RunResult, member: int | None = None) -> TrainedFilter:
-    """The filter of one member (``member``), or of all members stacked (``None``)."""
+    """The filter of one member (``member``), or of all members stacked (``None``; a
+    population of one gives an unstacked filter)."""
     training = jax.device_get(result.state.training)
+    if member is None and result.population.size == 1:
+        member = 0  # a set of one filter is a plain (unstacked) filter
     config = result.population.configs[0 if member is None else member]
     take = (lambda x: x) if member is None else (lambda x: x[member])
     n = result.population.size if member is None else 1

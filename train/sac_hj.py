@@ -20,7 +20,8 @@ Entropy: as in SAC the actor maximises ``E[min_i Q_i(s, a) - alpha log pi(a | s)
 entropy bonus is *not* added to the critic target: Q keeps the units of ``c h``, so its
 zero level set stays the learned safe-set boundary.
 
-Every optimiser is AdamW (lr 3e-4) behind global-norm clipping (10). Optimisers are built
+Every optimiser is AdamW (lr 3e-4) behind global-norm clipping (10), applied to each
+network's parameters flattened into one vector (fewer, larger kernels). Optimisers are built
 from the traced :class:`~mjx_hj.train.config.Hyper`, so population members (sweeps,
 Single filters) may use different learning rates in one vmapped program.
 """

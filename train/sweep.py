@@ -20,7 +20,6 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mjx_hj.envs.base import Env
 from mjx_hj.train.config import SWEEPABLE, TrainConfig
@@ -117,8 +116,9 @@ def sweep(
     result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, label="sweep")
     spec = filter_spec(env, base, 1)
     params = jax.device_get((result.state.training.actor_params, result.state.training.critic_params))
+    key = jax.random.PRNGKey(eval_seed)
     evaluate = jax.jit(jax.vmap(
-        lambda a, c: direct_switching_rollouts(env, TrainedFilter(a, c, spec), jax.random.PRNGKey(eval_seed), eval_episodes)
+        lambda a, c: direct_switching_rollouts(env, TrainedFilter(a, c, spec), key, eval_episodes)
     ))
     evaluation = jax.device_get(evaluate(*params))
     last = result.history[-1]["metrics"] if result.history else {}
@@ -131,10 +131,10 @@ def sweep(
         rows.append(row)
     if out_dir is not None and jax.process_index() == 0:
         for k, config in enumerate(configs):
-            take = lambda x: x[k]  # noqa: E731
-            TrainedFilter(
-                jax.tree.map(take, params[0]), jax.tree.map(take, params[1]), filter_spec(env, config, 1)
-            ).save(os.path.join(os.fspath(out_dir), "filters", f"variant_{k}"))
+            actor, critic = jax.tree.map(lambda x, k=k: x[k], params)
+            TrainedFilter(actor, critic, filter_spec(env, config, 1)).save(
+                os.path.join(os.fspath(out_dir), "filters", f"variant_{k}")
+            )
         write_table(rows, out_dir, {"variants": len(configs), "train_wall_s": wall, "base": json.loads(base.to_json())})
     return rows
 
