@@ -158,8 +158,9 @@ class SafeGrab(PandaTask, Env):
         data = {"physics": d, "code": jnp.asarray(code, jnp.float32), "t": jnp.zeros((), jnp.int32),
                 "latched": jnp.full((), -1, jnp.int32)}
         zero = jnp.zeros(())
+        # No grasp-order flags: OC does not apply to Safe Grab.
         info = {"truncated": zero, "filter_may_act": jnp.ones(()), "task_score": zero,
-                "collision": zero, "new_grasp": zero, "new_grasp_correct": zero, "blown_up": zero}
+                "collision": zero, "blown_up": zero}
         return self._finish(State(data=data, obs=jnp.zeros(self.observation_size), h=zero, done=zero,
                                   info=info, metrics={}), d, data)
 
@@ -222,10 +223,9 @@ class SafeGrab(PandaTask, Env):
         h = self.failure_margin(d, data["code"], held)
         success = self.in_goal(d) & ~held
         truncated = (data["t"] >= c.episode_length) & ~success
-        new_grasp = held & (state.data["latched"] < 0)
         f = lambda x: x.astype(jnp.float32)
         info = dict(state.info, truncated=f(truncated), task_score=f(success), collision=f(h < 0),
-                    new_grasp=f(new_grasp), new_grasp_correct=f(new_grasp), filter_may_act=jnp.ones(()))
+                    filter_may_act=jnp.ones(()))
         return state.replace(data=data, obs=self.observe(d, data["code"]), h=h,
                              done=f(success | truncated), info=info)
 

@@ -133,3 +133,15 @@ def test_failure_margin_agrees_with_brute_force(task):
                 assert abs(float(dist[i]) - brute) < 1e-3, (task, spec.name, float(dist[i]), brute)
                 checked += 1
     assert checked >= 6
+
+
+def test_renders_agent_and_wrist_views_of_the_panda_scene():
+    from mjx_hj.envs import render
+
+    env = make("safe_grab")
+    state = jax.jit(env.reset)(jax.random.key(0))
+    images = [render.render(env.mj_model, state.data["physics"], cam, 96, 128) for cam in ("agentview", "wristview")]
+    for image in images:
+        assert image.shape == (96, 128, 3) and image.dtype == np.uint8
+        assert image.std() > 5.0  # not blank
+    assert not np.array_equal(images[0], images[1])

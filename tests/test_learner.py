@@ -259,7 +259,7 @@ def three_rock_env():
     return DriftingBoat(config)
 
 
-def test_single_filters_in_one_program_equal_separate_runs():
+def test_single_filters_in_one_program_equal_separate_runs(tmp_path):
     env = three_rock_env()
     config = TrainConfig(**{**SMALL, "grad_steps": 16}, filter_kind="single", epochs=3)
     together = loop.run(env, loop.population_for(env, config), progress=False)
@@ -277,6 +277,10 @@ def test_single_filters_in_one_program_equal_separate_runs():
     assert jax.vmap(lambda f: f.value(obs))(stacked).shape == (3, 4)
     with pytest.raises(ValueError, match="take .single"):
         stacked.value(obs)
+    stacked.save(tmp_path / "single")
+    loaded = load(tmp_path / "single", kind="single", n_filters=3)
+    for a, b in zip(params(loaded), params(stacked), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 # --- devices: 4 forced CPU devices == 1 ---------------------------------------------------------
