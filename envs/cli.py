@@ -20,7 +20,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
+
+from mjx_hj.hardware import cpu_model
 import resource
 import sys
 import time
@@ -66,16 +67,6 @@ def make_task(name: str) -> Env:
     return make(name)  # the registry's ValueError lists its tasks
 
 
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (``platform.processor()`` elsewhere)."""
-    try:
-        with open("/proc/cpuinfo") as cpuinfo:
-            for line in cpuinfo:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def device_description() -> tuple[str, str]:

@@ -258,3 +258,52 @@ def pick_place_action(
 def quat_yaw(quat: jax.Array) -> jax.Array:
     w, x, y, z = quat[0], quat[1], quat[2], quat[3]
     return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+class AvoidTask(PandaTask):
+    """Shared pieces of the collision-avoidance tasks (Safe Grab, Safe Wipe): kinematic scene
+    objects named by the constraint, constraint sampling, per-object signed distances and
+    ``h = d_min(designated) - d_thresh``. Objects are bodies ``object_<i>`` (geom ``object_<i>_g``)."""
+
+    def _init_objects(self, specs, constraint_sets) -> None:
+        m = self.mj_model
+        self.specs = tuple(specs)
+        names = [f"object_{i}" for i in range(len(self.specs))]
+        self._object_mocap = jnp.asarray(m.body_mocapid[self.scene.body_ids(names)])
+        self._object_geoms = self.scene.geom_ids([f"{n}_g" for n in names])
+        self._sets = jnp.asarray(constraint_sets, jnp.float32)
+        if self._sets.shape[1:] != (len(self.specs),):
+            raise ValueError(f"constraint_sets rows need {len(self.specs)} entries, got shape {tuple(self._sets.shape)}")
+
+    @property
+    def constraint_size(self) -> int:
+        return len(self.specs)
+
+    @property
+    def vocabulary(self) -> tuple[str, ...]:
+        return self.config.objects
+
+    def reset(self, rng: jax.Array):
+        rng, pick = jax.random.split(rng)
+        code = self._sets[jax.random.randint(pick, (), 0, self._sets.shape[0])]
+        return self.reset_with_constraint(rng, code)
+
+    def object_poses(self, d: mjx.Data) -> jax.Array:
+        """[n * 7]: position and quaternion of every scene object."""
+        return jnp.concatenate([d.mocap_pos[self._object_mocap], d.mocap_quat[self._object_mocap]], 1).reshape(-1)
+
+    def distances_to_objects(self, d: mjx.Data, shapes: list[distances.Shape]) -> jax.Array:
+        """[n]: the smallest signed distance from any of ``shapes`` to each scene object."""
+        out = jnp.zeros(len(self.specs))
+        for kind in ("box", "cylinder", "capsule"):
+            idx = [i for i, s in enumerate(self.specs) if s.kind == kind]
+            if idx:
+                g = self._object_geoms[idx]
+                objects = distances.from_geom(kind, d.geom_xpos[g], d.geom_xmat[g], self.mjx_model.geom_size[g])
+                out = out.at[jnp.asarray(idx)].set(distances.min_distance_to_each(shapes, objects))
+        return out
+
+    def margin(self, object_distances: jax.Array, code: jax.Array) -> jax.Array:
+        """h = min over designated objects of the distance, minus d_thresh."""
+        masked = jnp.where(code > 0.5, object_distances, distances.MASKED_DISTANCE)
+        return jnp.min(masked) - self.config.d_thresh

@@ -28,7 +28,7 @@ from mjx_hj import constraints
 from mjx_hj.envs import distances
 from mjx_hj.envs.base import Env, State
 from mjx_hj.envs.manipulation import (
-    ControlConfig, PandaTask, PickPlaceGains, ROBOT_STATE_SIZE,
+    AvoidTask, ControlConfig, PickPlaceGains, ROBOT_STATE_SIZE,
     pick_place_action, quat_yaw, yaw_quat,
 )
 from mjx_hj.envs.objects import BLOCK_HALF, ObjectSpec, obstacle
@@ -74,14 +74,14 @@ def object_xml(i: int, spec: ObjectSpec) -> str:
     )
 
 
-class SafeGrab(PandaTask, Env):
+class SafeGrab(AvoidTask, Env):
     """Observation: robot (23) + object poses (3 x 7) + block pose (7) + goal (3) + multi-hot (3)."""
 
     def __init__(self, config: SafeGrabConfig | None = None):
         self.config = c = config or default_config()
         self.control = c.control
-        self.specs = tuple(obstacle(n) for n in c.objects)
-        body = "\n".join(object_xml(i, s) for i, s in enumerate(self.specs))
+        specs = tuple(obstacle(n) for n in c.objects)
+        body = "\n".join(object_xml(i, s) for i, s in enumerate(specs))
         body += (
             f'\n<body name="target_block" pos="0 -0.25 {BLOCK_HALF}"><freejoint/>'
             f'<geom name="target_block_g" type="box" size="{BLOCK_HALF} {BLOCK_HALF} {BLOCK_HALF}" '
@@ -94,10 +94,8 @@ class SafeGrab(PandaTask, Env):
         m = self.mj_model
         self._block_body = int(self.scene.body_ids(["target_block"])[0])
         self._block_qpos = int(m.jnt_qposadr[m.body_jntadr[self._block_body]])
-        self._object_mocap = jnp.asarray(m.body_mocapid[self.scene.body_ids([f"object_{i}" for i in range(len(self.specs))])])
         self._goal_mocap = int(m.body_mocapid[self.scene.body_ids(["goal"])[0]])
-        self._object_geoms = self.scene.geom_ids([f"object_{i}_g" for i in range(len(self.specs))])
-        self._sets = jnp.asarray(c.constraint_sets, jnp.float32)
+        self._init_objects(specs, c.constraint_sets)
         self._block_size = jnp.full((3,), BLOCK_HALF)
 
     # ---- protocol ----
@@ -108,19 +106,6 @@ class SafeGrab(PandaTask, Env):
     @property
     def action_size(self) -> int:
         return 7
-
-    @property
-    def constraint_size(self) -> int:
-        return len(self.specs)
-
-    @property
-    def vocabulary(self) -> tuple[str, ...]:
-        return self.config.objects
-
-    def reset(self, rng: jax.Array) -> State:
-        rng, pick = jax.random.split(rng)
-        code = self._sets[jax.random.randint(pick, (), 0, self._sets.shape[0])]
-        return self.reset_with_constraint(rng, code)
 
     def sample_layout(self, rng: jax.Array):
         """Block, goal and object positions (the scene) from one key."""
@@ -181,32 +166,16 @@ class SafeGrab(PandaTask, Env):
     def goal_pos(self, d: mjx.Data) -> jax.Array:
         return d.mocap_pos[self._goal_mocap]
 
-    def object_shapes(self, d: mjx.Data) -> list[distances.Shape]:
-        """The scene objects grouped by kind, with the member indices of each group."""
-        groups = []
-        for kind in ("box", "cylinder", "capsule"):
-            idx = [i for i, s in enumerate(self.specs) if s.kind == kind]
-            if idx:
-                g = self._object_geoms[idx]
-                groups.append((idx, distances.from_geom(kind, d.geom_xpos[g], d.geom_xmat[g], self.mjx_model.geom_size[g])))
-        return groups
-
     def object_distances(self, d: mjx.Data, held: jax.Array) -> jax.Array:
         """Distance from the whole manipulator (plus the block when held) to each object [n]."""
-        sc = self.scene
-        manipulator = self.manipulator_shapes(d)
+        arm = self.distances_to_objects(d, self.manipulator_shapes(d))
         block = distances.from_geom("box", d.xpos[self._block_body][None], d.xmat[self._block_body].reshape(1, 3, 3),
                                     self._block_size[None])
-        out = jnp.zeros(len(self.specs))
-        for idx, shapes in self.object_shapes(d):
-            arm = distances.min_distance_to_each(manipulator, shapes)
-            carried = distances.min_distance_to_each([block], shapes)
-            out = out.at[jnp.asarray(idx)].set(jnp.where(held, jnp.minimum(arm, carried), arm))
-        return out
+        carried = self.distances_to_objects(d, [block])
+        return jnp.where(held, jnp.minimum(arm, carried), arm)
 
     def failure_margin(self, d: mjx.Data, code: jax.Array, held: jax.Array) -> jax.Array:
-        dist = self.object_distances(d, held)
-        return jnp.min(jnp.where(code > 0.5, dist, distances.MASKED_DISTANCE)) - self.config.d_thresh
+        return self.margin(self.object_distances(d, held), code)
 
     def in_goal(self, d: mjx.Data) -> jax.Array:
         block = d.xpos[self._block_body]
@@ -214,8 +183,7 @@ class SafeGrab(PandaTask, Env):
         return inside & (block[2] < BLOCK_HALF + 0.01)
 
     def observe(self, d: mjx.Data, code: jax.Array) -> jax.Array:
-        objects = jnp.concatenate([d.mocap_pos[self._object_mocap], d.mocap_quat[self._object_mocap]], 1)
-        return jnp.concatenate([self.robot_state(d), objects.reshape(-1), self.block_pose(d), self.goal_pos(d), code])
+        return jnp.concatenate([self.robot_state(d), self.object_poses(d), self.block_pose(d), self.goal_pos(d), code])
 
     def _finish(self, state: State, d: mjx.Data, data: dict) -> State:
         c = self.config

@@ -25,7 +25,7 @@ from mujoco import mjx
 from mjx_hj import constraints
 from mjx_hj.envs import distances
 from mjx_hj.envs.base import Env, State
-from mjx_hj.envs.manipulation import DOWN, ControlConfig, PandaTask, ROBOT_STATE_SIZE, towards, yaw_quat
+from mjx_hj.envs.manipulation import DOWN, AvoidTask, ControlConfig, ROBOT_STATE_SIZE, towards, yaw_quat
 from mjx_hj.envs.objects import obstacle
 from mjx_hj.envs.robot import TCP_DEPTH, PandaScene, SceneOptions, scene_xml
 from mjx_hj.envs.safe_grab import object_xml
@@ -58,13 +58,13 @@ def default_config() -> SafeWipeConfig:
     return SafeWipeConfig()
 
 
-class SafeWipe(PandaTask, Env):
+class SafeWipe(AvoidTask, Env):
     """Observation: robot (23) + object poses (3 x 7) + patch centre (3) + multi-hot (3)."""
 
     def __init__(self, config: SafeWipeConfig | None = None):
         self.config = c = config or default_config()
         self.control = c.control
-        self.specs = tuple(obstacle(n) for n in c.objects)
+        specs = tuple(obstacle(n) for n in c.objects)
         n = c.dirt_grid
         offsets = (np.arange(n) - (n - 1) / 2) * c.dirt_spacing
         self._dirt_offsets = jnp.asarray(np.stack(np.meshgrid(offsets, offsets), -1).reshape(-1, 2), jnp.float32)
@@ -72,17 +72,15 @@ class SafeWipe(PandaTask, Env):
             f'<geom class="ghost" type="cylinder" size="0.008 0.0005" pos="{x:g} {y:g} 0" rgba="0.35 0.25 0.1 1"/>'
             for x, y in np.asarray(self._dirt_offsets)
         )
-        body = "\n".join(object_xml(i, s) for i, s in enumerate(self.specs))
+        body = "\n".join(object_xml(i, s) for i, s in enumerate(specs))
         body += f'\n<body name="dirt" mocap="true" pos="0 0 0.0006">{dirt}</body>'
         pad = (f'<geom name="wipe_pad" type="box" pos="0 0 {PAD_CENTRE:g}" size="{" ".join(map(str, PAD_HALF))}" '
                'condim="3" friction="0.3" rgba="0.2 0.5 0.9 1" mass="0.05"/>')
         self._init_scene(PandaScene(scene_xml(body, options=c.scene, hand_attachments=pad)))
         m = self.mj_model
         self._pad_geom = int(self.scene.geom_ids(["wipe_pad"])[0])
-        self._object_mocap = jnp.asarray(m.body_mocapid[self.scene.body_ids([f"object_{i}" for i in range(len(self.specs))])])
         self._dirt_mocap = int(m.body_mocapid[self.scene.body_ids(["dirt"])[0]])
-        self._object_geoms = self.scene.geom_ids([f"object_{i}_g" for i in range(len(self.specs))])
-        self._sets = jnp.asarray(c.constraint_sets, jnp.float32)
+        self._init_objects(specs, c.constraint_sets)
         self._pad_size = jnp.asarray(PAD_HALF)
 
     @property
@@ -94,21 +92,8 @@ class SafeWipe(PandaTask, Env):
         return 3
 
     @property
-    def constraint_size(self) -> int:
-        return len(self.specs)
-
-    @property
-    def vocabulary(self) -> tuple[str, ...]:
-        return self.config.objects
-
-    @property
     def n_dirt(self) -> int:
         return int(self._dirt_offsets.shape[0])
-
-    def reset(self, rng: jax.Array) -> State:
-        rng, pick = jax.random.split(rng)
-        code = self._sets[jax.random.randint(pick, (), 0, self._sets.shape[0])]
-        return self.reset_with_constraint(rng, code)
 
     def sample_layout(self, rng: jax.Array):
         c = self.config
@@ -171,23 +156,14 @@ class SafeWipe(PandaTask, Env):
         return super().manipulator_shapes(d) + [pad]
 
     def object_distances(self, d: mjx.Data) -> jax.Array:
-        out = jnp.zeros(len(self.specs))
-        arm = self.manipulator_shapes(d)
-        for kind in ("box", "cylinder", "capsule"):
-            idx = [i for i, s in enumerate(self.specs) if s.kind == kind]
-            if idx:
-                g = self._object_geoms[idx]
-                shapes = distances.from_geom(kind, d.geom_xpos[g], d.geom_xmat[g], self.mjx_model.geom_size[g])
-                out = out.at[jnp.asarray(idx)].set(distances.min_distance_to_each(arm, shapes))
-        return out
+        """Distance from the whole manipulator (with the pad) to each object [n]."""
+        return self.distances_to_objects(d, self.manipulator_shapes(d))
 
     def failure_margin(self, d: mjx.Data, code: jax.Array) -> jax.Array:
-        dist = self.object_distances(d)
-        return jnp.min(jnp.where(code > 0.5, dist, distances.MASKED_DISTANCE)) - self.config.d_thresh
+        return self.margin(self.object_distances(d), code)
 
     def observe(self, d: mjx.Data, code: jax.Array) -> jax.Array:
-        objects = jnp.concatenate([d.mocap_pos[self._object_mocap], d.mocap_quat[self._object_mocap]], 1)
-        return jnp.concatenate([self.robot_state(d), objects.reshape(-1), d.mocap_pos[self._dirt_mocap], code])
+        return jnp.concatenate([self.robot_state(d), self.object_poses(d), d.mocap_pos[self._dirt_mocap], code])
 
     def _finish(self, state: State, d: mjx.Data, data: dict) -> State:
         c = self.config

@@ -21,6 +21,8 @@ import importlib.metadata
 import json
 import os
 import platform
+
+from mjx_hj.hardware import cpu_model
 from pathlib import Path
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
@@ -247,15 +249,6 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def hardware_info() -> dict[str, Any]:
@@ -266,7 +259,7 @@ def hardware_info() -> dict[str, Any]:
     return {
         "platform": platform.platform(),
         "python": platform.python_version(),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "cpu_count": os.cpu_count(),
         "backend": jax.default_backend(),
         "devices": [getattr(d, "device_kind", str(d)) for d in devices],

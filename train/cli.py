@@ -16,7 +16,8 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
+
+from mjx_hj.hardware import cpu_model
 import sys
 import time
 import types
@@ -129,15 +130,6 @@ def run_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def hardware() -> dict[str, Any]:
