@@ -148,6 +148,13 @@ class PandaTask:
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(blown_up, a, b), d, new)
         return new, blown_up
 
+    @staticmethod
+    def _end_if_blown_up(state, blown_up: jax.Array):
+        """A physics blow-up ends the episode (done) as a terminal end, never a time limit."""
+        flag = blown_up.astype(jnp.float32)
+        truncated = jnp.where(blown_up, 0.0, state.info["truncated"])
+        return state.replace(done=jnp.maximum(state.done, flag), info=dict(state.info, blown_up=flag, truncated=truncated))
+
     def _apply_pose_action(self, d: mjx.Data, action: jax.Array, latched: jax.Array):
         """7-D action: translation, axis-angle rotation, gripper (-1 open ... +1 closed).
 

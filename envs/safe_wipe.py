@@ -139,9 +139,7 @@ class SafeWipe(AvoidTask, Env):
         d, blown_up = self._apply_translation_action(state.data["physics"], action, jnp.asarray(DOWN), 0.0)
         data = dict(state.data, physics=d, t=state.data["t"] + 1)
         new = self._finish(state, d, data)
-        done = jnp.maximum(new.done, blown_up.astype(jnp.float32))
-        truncated = jnp.where(blown_up, 0.0, new.info["truncated"])
-        return new.replace(done=done, info=dict(new.info, blown_up=blown_up.astype(jnp.float32), truncated=truncated))
+        return self._end_if_blown_up(new, blown_up)
 
     # ---- task pieces ----
     def dirt_points(self, d: mjx.Data) -> jax.Array:

@@ -211,10 +211,7 @@ class StackBlocks(PandaTask, Env):
         data = dict(state.data, physics=d, t=state.data["t"] + 1, latched=latched)
         data = self._advance(data)
         new = self._finish(state, d, data)
-        info = new.info
-        done = jnp.maximum(new.done, blown_up.astype(jnp.float32))
-        truncated = jnp.where(blown_up, 0.0, info["truncated"])
-        return new.replace(done=done, info=dict(info, blown_up=blown_up.astype(jnp.float32), truncated=truncated))
+        return self._end_if_blown_up(new, blown_up)
 
     # ---- task pieces ----
     def block_poses(self, d: mjx.Data) -> jax.Array:
