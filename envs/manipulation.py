@@ -203,7 +203,6 @@ class PickPlaceGains:
     place_tol: float = 0.012
     descend_speed: float = 0.5
     transport_height: float = 0.08  # above the place point's z: low and direct, like the paper's nominal
-    release_height: float = 0.004  # the held block is let go this far above its place
 
 
 def pick_place_action(
@@ -240,11 +239,8 @@ def pick_place_action(
     approach_grip = jnp.where(aligned & at_height, 1.0, -1.0)
     # Transport / lower / release (holding).
     carry_xy = jnp.where(lifted, place_pos[:2], tcp[:2])
-    # Aim the held block a few millimetres above its place and let go there: driving it onto
-    # the surface presses it into the block below (the weld is stiff), which can blow a stack up.
-    drop_point = place_pos + (g.grasp_offset + g.release_height) * up
-    carry_target = jnp.where(above_place, drop_point, jnp.concatenate([carry_xy, carry_z[None]]))
-    release = above_place & (tcp[2] - drop_point[2] < 0.004)
+    carry_target = jnp.where(above_place, place_pos + g.grasp_offset * up, jnp.concatenate([carry_xy, carry_z[None]]))
+    release = above_place & (tcp[2] - (place_pos[2] + g.grasp_offset) < 0.008)
     carry_grip = jnp.where(release, -1.0, 1.0)
     carry_speed = jnp.where(above_place, g.descend_speed, 1.0)
     # Retreat once placed.
