@@ -17,8 +17,9 @@ TASKS: dict[str, tuple[str, str]] = {
     "stack_blocks_3": ("mjx_hj.envs.stack_blocks", "StackBlocks3"),
     "stack_blocks_4": ("mjx_hj.envs.stack_blocks", "StackBlocks4"),
     "toy": ("mjx_hj.envs.toy", "DriftingBoat"),
+    "drifting_boat": ("mjx_hj.envs.toy", "DriftingBoat"),  # the evaluator's name for the toy env
 }
-TASK_NAMES: tuple[str, ...] = tuple(n for n in TASKS if n != "toy")
+TASK_NAMES: tuple[str, ...] = tuple(n for n in TASKS if n not in ("toy", "drifting_boat"))
 
 
 def default_config(name: str) -> Any:

@@ -37,36 +37,14 @@ from mjx_hj.envs.base import Env, State
 TOY_TASK = "toy"
 
 
-def registry_task_names() -> tuple[str, ...]:
-    """Names in the env registry (``mjx_hj.envs.TASK_NAMES`` or the keys of ``TASKS``)."""
-    for attribute in ("TASK_NAMES", "TASKS"):
-        names = getattr(envs_lib, attribute, None)
-        if names:
-            return tuple(names)  # a sequence of names, or a dict keyed by name
-    return ()
-
-
 def bench_task_names() -> tuple[str, ...]:
-    """What ``--task`` accepts besides ``all``: the registry's tasks and ``toy``."""
-    names = registry_task_names()
-    return names if TOY_TASK in names else names + (TOY_TASK,)
+    """What ``--task`` accepts besides ``all``: the registry's MJX tasks and ``toy``."""
+    return envs_lib.TASK_NAMES + (TOY_TASK,)
 
 
 def make_task(name: str) -> Env:
-    """The registry's env ``name`` (``mjx_hj.envs.make``); ``toy`` is the toy DriftingBoat."""
-    if name == TOY_TASK and name not in registry_task_names():
-        from mjx_hj.envs.toy import DriftingBoat
-
-        return DriftingBoat()
-    make = getattr(envs_lib, "make", None)
-    if make is None:
-        raise ValueError(
-            f"unknown task {name!r}: the task registry (mjx_hj.envs.make) is not built yet; "
-            f"accepted: {[TOY_TASK, 'all']}"
-        )
-    return make(name)  # the registry's ValueError lists its tasks
-
-
+    """The registry's env ``name``; its ValueError lists the registered tasks."""
+    return envs_lib.make(name)
 
 
 def device_description() -> tuple[str, str]:
@@ -171,7 +149,7 @@ def _print_human(result: dict[str, Any]) -> None:
 
 def run_bench_env(args: argparse.Namespace) -> int:
     if args.task == "all":
-        tasks = registry_task_names() or (TOY_TASK,)
+        tasks = envs_lib.TASK_NAMES
     else:
         tasks = (args.task,)
     for task in tasks:

@@ -25,6 +25,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_hj.envs import distances
+from mjx_hj.envs.base import State
 from mjx_hj.envs.robot import FINGER_OPEN, GRASP_OFFSET, PandaScene
 
 # TCP orientation with the gripper pointing down and the fingers closing along world x.
@@ -147,6 +148,14 @@ class PandaTask:
         blown_up = ~finite | (jnp.max(jnp.abs(jnp.where(finite, new.qvel, 0.0))) > self.control.blow_up_speed)
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(blown_up, a, b), d, new)
         return new, blown_up
+
+    def _first_state(self, d: mjx.Data, data: dict, flags: tuple[str, ...]) -> State:
+        """The State at reset: ``flags`` (and ``truncated``) zero, the filter may act;
+        the task's ``_finish`` fills in obs, h and the flags' values."""
+        zero = jnp.zeros(())
+        info = {"truncated": zero, "filter_may_act": jnp.ones(()), **{k: zero for k in flags}}
+        state = State(data=data, obs=jnp.zeros(self.observation_size), h=zero, done=zero, info=info, metrics={})
+        return self._finish(state, d, data)
 
     @staticmethod
     def _end_if_blown_up(state, blown_up: jax.Array):

@@ -142,12 +142,8 @@ class SafeGrab(AvoidTask, Env):
         d = mjx.com_pos(self.mjx_model, mjx.kinematics(self.mjx_model, d))
         data = {"physics": d, "code": jnp.asarray(code, jnp.float32), "t": jnp.zeros((), jnp.int32),
                 "latched": jnp.full((), -1, jnp.int32)}
-        zero = jnp.zeros(())
         # No grasp-order flags: OC does not apply to Safe Grab.
-        info = {"truncated": zero, "filter_may_act": jnp.ones(()), "task_score": zero,
-                "collision": zero, "blown_up": zero}
-        return self._finish(State(data=data, obs=jnp.zeros(self.observation_size), h=zero, done=zero,
-                                  info=info, metrics={}), d, data)
+        return self._first_state(d, data, ("task_score", "collision", "blown_up"))
 
     def step(self, state: State, action: jax.Array) -> State:
         action = jnp.clip(action, -1.0, 1.0)

@@ -199,11 +199,7 @@ class StackBlocks(PandaTask, Env):
             "order": order, "stacked": stacked, "order_ok": jnp.ones((), bool),
         }
         data["code"] = self._code(data)
-        zero = jnp.zeros(())
-        info = {"truncated": zero, "filter_may_act": jnp.ones(()), "task_score": zero,
-                "new_grasp": zero, "new_grasp_correct": zero, "blown_up": zero}
-        return self._finish(State(data=data, obs=jnp.zeros(self.observation_size), h=zero, done=zero,
-                                  info=info, metrics={}), d, data)
+        return self._first_state(d, data, ("task_score", "new_grasp", "new_grasp_correct", "blown_up"))
 
     def step(self, state: State, action: jax.Array) -> State:
         action = jnp.clip(action, -1.0, 1.0)

@@ -57,18 +57,9 @@ def canonical_task(task: str) -> str:
 
 
 def make_env(task: str) -> Env:
-    """The env of ``task``: the toy ``drifting_boat`` or an MJX task from ``mjx_hj.envs.make``."""
-    if task in TOY_TASKS:
-        from mjx_hj.envs.toy import DriftingBoat
+    """The registry's env ``task`` (``toy`` / ``drifting_boat`` is the toy env)."""
+    from mjx_hj.envs import make
 
-        return DriftingBoat()
-    try:
-        from mjx_hj.envs import make
-    except ImportError:
-        raise ValueError(
-            f"unknown task {task!r}: the MJX tasks need mjx_hj.envs.make, which is not "
-            f"available; accepted now: {list(TOY_TASKS)}"
-        ) from None
     return make(task)
 
 

@@ -34,19 +34,9 @@ SET_BY_NAMED_OPTIONS = ("task", "obs_mode", "filter_kind")  # --task / --obs / -
 
 
 def make_env(task: str) -> Env:
-    """``toy`` -> DriftingBoat; any other name through the task registry ``mjx_hj.envs.make``."""
-    if task == TOY:
-        from mjx_hj.envs.toy import DriftingBoat
+    """The registry's env ``task`` (``toy`` is the DriftingBoat); errors list the tasks."""
+    from mjx_hj.envs import make
 
-        return DriftingBoat()
-    import mjx_hj.envs as envs
-
-    make = getattr(envs, "make", None)
-    if make is None:
-        raise ValueError(
-            f"unknown task {task!r}: the task registry mjx_hj.envs.make is not available yet; "
-            f"accepted now: [{TOY!r}]"
-        )
     return make(task)
 
 
