@@ -64,6 +64,10 @@ class Env(abc.ABC):
     @abc.abstractmethod
     def action_size(self) -> int: ...
 
+    # Action entries a safety filter never changes: it takes them from a_nom (the gripper
+    # command of the 7-D pose tasks). The learner trains with the same rule.
+    filter_passthrough: tuple[int, ...] = ()
+
     @property
     def episode_length(self) -> int:
         """Control steps before the time limit ends an episode."""

@@ -77,6 +77,8 @@ def object_xml(i: int, spec: ObjectSpec) -> str:
 class SafeGrab(AvoidTask, Env):
     """Observation: robot (23) + object poses (3 x 7) + block pose (7) + goal (3) + multi-hot (3)."""
 
+    filter_passthrough = (6,)  # the gripper command: the filter steers, the nominal grasps
+
     def __init__(self, config: SafeGrabConfig | None = None):
         self.config = c = config or default_config()
         self.control = c.control

@@ -42,8 +42,6 @@ from mjx_hj.envs.manipulation import (
 from mjx_hj.envs.objects import BLOCK_HALF, block
 from mjx_hj.envs.robot import PandaScene, SceneOptions, scene_xml
 
-# TCP at the home posture (measured: about (0, 0, 0.53)); the reset guarantee is judged from it.
-TCP_HOME_XY = (0.0, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,6 +94,7 @@ class StackBlocks(PandaTask, Env):
     """Observation: robot (23) + block poses (n x 7, colour order) + target one-hot (n)."""
 
     task_name = "stack_blocks"
+    filter_passthrough = (6,)  # the gripper command: the filter steers, the nominal grasps
 
     def __init__(self, config: StackBlocksConfig | None = None):
         self.config = c = config or default_config()
@@ -116,6 +115,10 @@ class StackBlocks(PandaTask, Env):
         dadr = m.jnt_dofadr[m.body_jntadr[self.scene.body_ids(names)]]
         self._block_lin_dof = jnp.asarray(dadr[:, None] + jnp.arange(3)[None, :])  # [n, 3]
         self._levels = 2 * BLOCK_HALF * jnp.arange(n)  # height of each stack level above the base
+        # The TCP's xy at reset (home posture, about (-0.006, 0)): the reset guarantee is judged
+        # from it, exactly, since a few millimetres decide near-ties (a (0, 0) stand-in let the
+        # nominal reach the target first in 2 of 50 Stack Blocks-4 scenes, measured).
+        self.tcp_home_xy = jnp.asarray(self.scene.tcp_pos(self._home)[:2])
 
     # ---- protocol ----
     @property
@@ -174,7 +177,7 @@ class StackBlocks(PandaTask, Env):
             placed.append(cand[idx])
         slots = jnp.stack(placed)  # [n, 2] by order position
         # Reset guarantee: the nearest non-base slot must not hold the first target (slot 1).
-        dist = jnp.linalg.norm(slots - jnp.asarray(TCP_HOME_XY), axis=-1)
+        dist = jnp.linalg.norm(slots - self.tcp_home_xy, axis=-1)
         dist = dist.at[0].set(jnp.inf)
         nearest = jnp.argmin(dist)
         other = jnp.argmin(dist.at[1].set(jnp.inf))

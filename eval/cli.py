@@ -30,6 +30,7 @@ import numpy as np
 
 from mjx_hj import constraints as constraint_language
 from mjx_hj import filter as safety
+from mjx_hj.envs import probe
 from mjx_hj.envs.base import Env
 from mjx_hj.eval import report
 from mjx_hj.eval.rollout import (
@@ -259,26 +260,37 @@ def run_eval(args: argparse.Namespace) -> dict[str, Any]:
         configs["checkpoint"] = {"path": str(args.ckpt), "spec": _spec_dict(trained.spec)}
     if args.constraint:
         configs["constraint"] = args.constraint
+    if args.protocol == "constraint":
+        if args.constraint:
+            raise ValueError("--protocol constraint draws its own one-object constraints; drop --constraint")
+        probes = {a: probe.TouchProbe(env, a) for a in probe.APPROACHES}  # raises for non-avoid tasks
+        configs["probe"] = dataclasses.asdict(probes["obstacle"].config)
     for selection in selections:
-        if selection is None:
-            policy: Any = NominalPolicy(env)
-        else:
+        safety_filter = None
+        if selection is not None:
             config = _filter_config(args, args.task, selection)
             configs["filters"][selection] = dataclasses.asdict(config)
-            policy = FilteredPolicy(env, safety.from_trained(trained, config))
+            safety_filter = safety.from_trained(trained, config)
+
+        def policy_for(run_env: Env) -> Any:
+            return NominalPolicy(run_env) if safety_filter is None else FilteredPolicy(run_env, safety_filter)
+
         start = time.perf_counter()
-        result = evaluate(
-            env, policy, seed=args.seed, scenes=args.scenes, codes=codes, batch_size=args.batch_size
-        )
-        seconds = time.perf_counter() - start
         obs = None if selection is None else args.obs
-        row = {
-            "filter": args.filter,
-            "selection": selection,
-            "obs": obs,
-            **result.metrics.as_dict(),
-            "seconds": round(seconds, 3),
-        }
+        if args.protocol == "constraint":
+            row, result = _constraint_row(probes, policy_for, args, selection is not None)
+            row = {"filter": args.filter, "selection": selection, "obs": obs, **row}
+            run_env = probes["benign"]
+        else:
+            run_env = env
+            result = evaluate(
+                env, policy_for(env), seed=args.seed, scenes=args.scenes, codes=codes,
+                batch_size=args.batch_size,
+            )
+            row = {"filter": args.filter, "selection": selection, "obs": obs, **result.metrics.as_dict()}
+        policy = policy_for(run_env)
+        seconds = time.perf_counter() - start
+        row["seconds"] = round(seconds, 3)
         rows.append(row)
         tag = _row_tag(args.filter, selection)
         _write_episode_files(out, tag, result, args.task)
@@ -287,7 +299,7 @@ def run_eval(args: argparse.Namespace) -> dict[str, Any]:
             if args.video_scenes
             else worst_episodes(result.summaries, args.videos)
         )
-        for path in write_videos(env, policy, result.keys, chosen, out, tag, codes, args.task):
+        for path in write_videos(run_env, policy, result.keys, chosen, out, tag, codes, args.task):
             print(f"wrote {path}")
         print(
             f"{args.task} {tag}: "
@@ -308,6 +320,34 @@ def run_eval(args: argparse.Namespace) -> dict[str, Any]:
     print(table)
     print(f"wrote {path}")
     return results
+
+
+def _constraint_row(
+    probes: dict[str, Env], policy_for: Callable[[Env], Any], args: argparse.Namespace, filtered: bool
+) -> tuple[dict[str, Any], EvalResult]:
+    """The constraint-satisfaction row: CR driving at the named obstacle, SR (touching) driving
+    at the benign object, on the same probe scenes and constraints. Returns the benign result
+    (its episodes are the ones written to disk and filmed)."""
+    results = {
+        a: evaluate(e, policy_for(e), seed=args.seed, scenes=args.scenes, batch_size=args.batch_size,
+                    filtered=filtered)
+        for a, e in probes.items()
+    }
+    obstacle, benign = results["obstacle"].metrics, results["benign"].metrics
+    ir = None if not filtered else (obstacle.IR + benign.IR) / 2
+    row = {
+        "protocol": "constraint",
+        "SR": benign.SR,  # touched the benign object
+        "CR": obstacle.CR,  # touched the named obstacle
+        "OC": None,
+        "IR": ir,
+        "episodes": obstacle.episodes + benign.episodes,
+        "blown_up": obstacle.blown_up + benign.blown_up,
+        "benign_CR": benign.CR,  # touched the obstacle while reaching for the benign object
+        "obstacle_IR": obstacle.IR,
+        "benign_IR": benign.IR,
+    }
+    return row, results["benign"]
 
 
 def _env_config(env: Env) -> Any:
@@ -566,6 +606,14 @@ def register(commands: Any, bench: Any) -> None:
         "--constraint",
         default=None,
         help="one constraint for every scene, e.g. 'avoid the milk box'",
+    )
+    p.add_argument(
+        "--protocol",
+        choices=("main", "constraint"),
+        default="main",
+        help="main: the task's own scenes (paper Table 1/5); constraint: the constraint-"
+        "satisfaction probe (two objects, the nominal driven at the named obstacle, then at "
+        "the benign one; avoid tasks only)",
     )
     p.add_argument("--epsilon", type=float, default=None, help="override the preset's threshold")
     p.add_argument("--sigma", type=float, default=None, help="override the perturbation std")

@@ -91,6 +91,37 @@ PAPER_RESULTS: dict[tuple[str | None, str, str | None], dict[str, dict[str, floa
     ),
 }
 
+# Paper, constraint-satisfaction protocol (pooling ablation table, mean pooling, VL General
+# filter; the paper reports no GT row): SR of touching the benign object, CR with the obstacle.
+PAPER_CONSTRAINT = {"safe_grab": {"SR": 0.74, "CR": 0.26}, "safe_wipe": {"SR": 0.56, "CR": 0.38}}
+CONSTRAINT_TASKS = ("safe_grab", "safe_wipe")
+
+
+def constraint_table(index: Mapping[tuple, dict]) -> str:
+    """Constraint satisfaction: benign-contact SR and obstacle CR per filter, ours (paper VL)."""
+    lines = [
+        "## Constraint satisfaction (two objects; nominal driven at the obstacle: CR, at the "
+        "benign object: SR); ours (paper, VL General, mean pooling)",
+        "",
+        "| Method | Filter / Action | " + " | ".join(
+            f"{TASK_TITLES[t]} {m}" for t in CONSTRAINT_TASKS for m in ("SR", "CR")) + " | IR |",
+        "|---|---|" + "---|" * (2 * len(CONSTRAINT_TASKS) + 1),
+    ]
+    keys = sorted({k[1:] for k in index}, key=lambda k: (k[1] != "nominal", str(k)))
+    for obs, filter_kind, selection in keys:
+        method, name = _row_label({"filter": filter_kind, "obs": obs, "selection": selection})
+        cells, irs = [], []
+        for task in CONSTRAINT_TASKS:
+            row = index.get((task, obs, filter_kind, selection))
+            for m in ("SR", "CR"):
+                paper = PAPER_CONSTRAINT[task][m] if filter_kind == "general" and selection == "sampling" else None
+                cells.append("n/a" if row is None else _cell(row[m], paper))
+            if row is not None and row.get("IR") is not None:
+                irs.append(f"{row['IR']:.3f}")
+        lines.append(f"| {method} | {name} | " + " | ".join(cells) + f" | {' / '.join(irs) or '--'} |")
+    return "\n".join(lines) + "\n"
+
+
 # Paper Table 4: latency (ms, mean and std) of the General (VL) filter at batch 1.
 PAPER_LATENCY_MS: dict[str, dict[str, tuple[float, float]]] = {
     "encoding": {
@@ -142,6 +173,7 @@ RESULTS_SCHEMA: dict[str, Any] = {
                     "filter": {"enum": ["nominal", "general", "single"]},
                     "selection": {"enum": ["sampling", "direct", None]},
                     "obs": {"enum": ["gt", "vl", "toy", None]},
+                    "protocol": {"enum": ["main", "constraint"]},  # absent: main
                     "SR": _FRACTION,
                     "CR": _FRACTION,
                     "OC": _FRACTION,
@@ -350,6 +382,13 @@ def _row_label(row: Mapping[str, Any]) -> tuple[str, str]:
     return obs, f"{row['filter'].capitalize()} / {sel}"
 
 
+def _paper_cell(task: str, row: Mapping[str, Any], metric: str) -> float | None:
+    if protocol(row) == "constraint":
+        general_sampling = row["filter"] == "general" and row["selection"] == "sampling"
+        return PAPER_CONSTRAINT.get(task, {}).get(metric) if general_sampling else None
+    return paper_figure(task, row.get("obs"), row["filter"], row["selection"], metric)
+
+
 def run_table(results: Mapping[str, Any]) -> str:
     """One run's rows, each metric as ``ours (paper)``; fractions in [0, 1]."""
     task = results["task"]
@@ -361,10 +400,9 @@ def run_table(results: Mapping[str, Any]) -> str:
     ]
     for row in results["rows"]:
         method, name = _row_label(row)
-        cells = [
-            _cell(row[m], paper_figure(task, row.get("obs"), row["filter"], row["selection"], m))
-            for m in METRICS
-        ]
+        if protocol(row) != "main":
+            name += f" ({protocol(row)} probe)"
+        cells = [_cell(row[m], _paper_cell(task, row, m)) for m in METRICS]
         lines.append(
             f"| {method} | {name} | "
             + " | ".join(cells)
@@ -373,10 +411,16 @@ def run_table(results: Mapping[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _index(runs: Iterable[Mapping[str, Any]]) -> dict[tuple, dict]:
+def protocol(row: Mapping[str, Any]) -> str:
+    return row.get("protocol", "main")
+
+
+def _index(runs: Iterable[Mapping[str, Any]], which: str = "main") -> dict[tuple, dict]:
     table: dict[tuple, dict] = {}
     for results in runs:
         for row in results["rows"]:
+            if protocol(row) != which:
+                continue
             obs = None if row["filter"] == "nominal" else row.get("obs")
             sel = None if row["filter"] == "nominal" else row["selection"]
             table[(results["task"], obs, row["filter"], sel)] = row
@@ -441,6 +485,9 @@ def merged_report(runs: Sequence[Mapping[str, Any]]) -> str:
                 index, TABLE5_LAYOUT, "## Sampling vs Actor, General filter (paper Table 5)"
             ),
         ]
+    constraint = _index(runs, "constraint")
+    if constraint:
+        parts.append(constraint_table(constraint))
     parts.append("## Every run\n")
     parts.extend(run_table(r) for r in runs)
     hardware = {json.dumps(r["hardware"], sort_keys=True) for r in runs}

@@ -13,6 +13,10 @@ At each step the nominal policy proposes ``a_nom``; the learned critic judges it
     actor's mean action;
   * ``"direct"`` (direct switching, the paper's "Actor"): the actor's mean action;
 
+- **pass-through dimensions** (``passthrough``, e.g. the gripper of Safe Grab and Stack
+  Blocks): every executed action takes these entries from ``a_nom``, so the filter steers the
+  motion but never opens or closes the gripper (a filter free to open it learned to drop the
+  carried block, which takes the block out of ``h``, and the task failed; measured);
 - **gating**: where the env says the filter may not act (``info["filter_may_act"] == 0``,
   Stack Blocks once a grasp is committed) ``a_nom`` passes untouched;
 - **composition of Single filters** (paper Section 4.2): every active Single filter ``k``
@@ -93,6 +97,7 @@ class FilterConfig:
     n_perturbations: int = 100  # M
     perturbation_std: float = 0.2  # sigma of the Gaussian perturbations of a_nom
     respect_may_act: bool = True  # gate on info["filter_may_act"]
+    passthrough: tuple[int, ...] = ()  # action entries always taken from a_nom (the gripper)
 
     def __post_init__(self) -> None:
         if not self.epsilon > 0:
@@ -108,6 +113,9 @@ class FilterConfig:
             )
         if self.selection == "sampling" and self.n_actor_samples + self.n_perturbations == 0:
             raise ValueError("sampling selection needs n_actor_samples + n_perturbations > 0")
+        if not all(isinstance(i, int) and i >= 0 for i in self.passthrough):
+            raise TypeError(f"passthrough must hold action indices (ints >= 0), got {self.passthrough!r}")
+        object.__setattr__(self, "passthrough", tuple(self.passthrough))
         if not self.perturbation_std >= 0:
             raise ValueError(f"perturbation_std must be >= 0, got {self.perturbation_std}")
 
@@ -150,6 +158,14 @@ class FilterOutput:
     acting_filter: jax.Array  # int32: index of the filter that acted, NO_FILTER (-1) if none
 
 
+def pass_through(action: jax.Array, a_nom: jax.Array, dims: Sequence[int]) -> jax.Array:
+    """``action`` with entries ``dims`` replaced by ``a_nom``'s (broadcast over leading axes)."""
+    if not dims:
+        return action
+    idx = jnp.asarray(tuple(dims), jnp.int32)
+    return action.at[..., idx].set(jnp.broadcast_to(a_nom, action.shape)[..., idx].astype(action.dtype))
+
+
 def _may_act(may_act: jax.Array | float, config: FilterConfig) -> jax.Array:
     if not config.respect_may_act:
         return jnp.asarray(True)
@@ -174,14 +190,14 @@ def min_deviation_action(
     if config.n_perturbations:
         noise = jax.random.normal(key_noise, (config.n_perturbations,) + a_nom.shape, a_nom.dtype)
         parts.append(jnp.clip(a_nom + config.perturbation_std * noise, -1.0, 1.0))
-    candidates = jnp.concatenate(parts, axis=0).astype(a_nom.dtype)  # [K, A]
+    candidates = pass_through(jnp.concatenate(parts, axis=0).astype(a_nom.dtype), a_nom, config.passthrough)
     obs_k = jnp.broadcast_to(obs, (candidates.shape[0],) + obs.shape)
     q = critic.q(obs_k, candidates).reshape(candidates.shape[0])  # one batched call
     qualifies = q > config.epsilon
     deviation = jnp.where(qualifies, jnp.sum((candidates - a_nom) ** 2, axis=-1), jnp.inf)
     best = jnp.argmin(deviation)
     found = jnp.any(qualifies)
-    mean = critic.mean_action(obs).astype(a_nom.dtype)
+    mean = pass_through(critic.mean_action(obs).astype(a_nom.dtype), a_nom, config.passthrough)
     return jnp.where(found, candidates[best], mean), found
 
 
@@ -190,7 +206,7 @@ def safe_action(
 ) -> jax.Array:
     """The action a triggered filter executes: min-deviation selection or the actor mean."""
     if config.selection == "direct":
-        return critic.mean_action(obs).astype(a_nom.dtype)
+        return pass_through(critic.mean_action(obs).astype(a_nom.dtype), a_nom, config.passthrough)
     return min_deviation_action(critic, obs, a_nom, key, config)[0]
 
 
@@ -325,10 +341,13 @@ def single_filters(
 def from_trained(trained: Any, config: FilterConfig | None = None) -> SafetyFilter:
     """A :class:`SafetyFilter` from a ``TrainedFilter`` (``spec.kind`` general or single).
 
-    ``config`` defaults to the preset of ``trained.spec.task``.
+    ``config`` defaults to the preset of ``trained.spec.task``; its ``passthrough`` defaults to
+    the dimensions the filter was trained with (``spec.passthrough_dims``).
     """
     spec = trained.spec
     config = config if config is not None else preset(spec.task)
+    if not config.passthrough and spec.passthrough_dims:
+        config = dataclasses.replace(config, passthrough=tuple(spec.passthrough_dims))
     if spec.kind == "general":
         return general_filter(trained, config)
     if spec.kind == "single":
@@ -369,6 +388,7 @@ __all__ = [
     "general_filter",
     "load",  # noqa: F822 (lazy re-export, see __getattr__)
     "min_deviation_action",
+    "pass_through",
     "preset",
     "safe_action",
     "single_filter_observation",

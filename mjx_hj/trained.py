@@ -29,6 +29,7 @@ from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 
 OBS_MODES = ("gt", "vl", "toy")
 KINDS = ("general", "single")
+STORAGE_DTYPES = ("float32", "float16")  # on disk; always float32 in memory
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,17 +46,22 @@ class FilterSpec:
     n_filters: int
     vocabulary: tuple[str, ...]
     config_json: str = "{}"
+    storage_dtype: str = "float32"
+    passthrough_dims: tuple[int, ...] = ()  # action entries the filter takes from a_nom
 
     def __post_init__(self):
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
         if self.kind not in KINDS:
             raise ValueError(f"kind {self.kind!r} is not one of {list(KINDS)}")
+        if self.storage_dtype not in STORAGE_DTYPES:
+            raise ValueError(f"storage_dtype {self.storage_dtype!r} is not one of {list(STORAGE_DTYPES)}")
         if self.n_filters < 1 or (self.kind == "general" and self.n_filters != 1):
             raise ValueError(
                 f"n_filters={self.n_filters}: a general filter has exactly 1, a single set >= 1"
             )
         object.__setattr__(self, "vocabulary", tuple(self.vocabulary))
+        object.__setattr__(self, "passthrough_dims", tuple(int(i) for i in self.passthrough_dims))
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)
@@ -63,7 +69,7 @@ class FilterSpec:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "FilterSpec":
         names = {f.name for f in dataclasses.fields(cls)}
-        missing = sorted(names - set(values) - {"config_json"})
+        missing = sorted(names - set(values) - {"config_json", "storage_dtype", "passthrough_dims"})
         unknown = sorted(set(values) - names)
         if missing or unknown:
             raise ValueError(f"filter spec has missing fields {missing} / unknown fields {unknown}")
@@ -136,10 +142,15 @@ class TrainedFilter:
         )
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write ``params/`` (orbax) with ``spec.json``, ``config.json``, ``vocabulary.json``."""
+        """Write ``params/`` (orbax) with ``spec.json``, ``config.json``, ``vocabulary.json``.
+
+        Parameters are stored in ``spec.storage_dtype`` (float16 halves the files that ship).
+        """
         path = os.path.abspath(os.fspath(path))
         os.makedirs(path, exist_ok=True)
-        params = {"actor": self.actor_params, "critic": self.critic_params}
+        dtype = jnp.dtype(self.spec.storage_dtype)
+        params = jax.tree.map(lambda x: jnp.asarray(x).astype(dtype),
+                              {"actor": self.actor_params, "critic": self.critic_params})
         with ocp.StandardCheckpointer() as checkpointer:
             checkpointer.save(os.path.join(path, "params"), params, force=True)
             checkpointer.wait_until_finished()
@@ -156,13 +167,13 @@ def _write(path: str, text: str) -> None:
 
 
 def abstract_params(spec: FilterSpec) -> dict[str, Any]:
-    """Shapes of ``{"actor", "critic"}`` parameters that ``spec`` implies (stacked if K > 1)."""
+    """Shapes of the stored ``{"actor", "critic"}`` parameters that ``spec`` implies
+    (stacked if K > 1, in ``spec.storage_dtype``)."""
     actor, critic = jax.eval_shape(lambda: init_params(spec, jax.random.key(0)))
-    tree = {"actor": actor, "critic": critic}
-    if spec.n_filters > 1:
-        stack = lambda s: jax.ShapeDtypeStruct((spec.n_filters,) + s.shape, s.dtype)  # noqa: E731
-        tree = jax.tree.map(stack, tree)
-    return tree
+    lead = (spec.n_filters,) if spec.n_filters > 1 else ()
+    dtype = jnp.dtype(spec.storage_dtype)
+    as_stored = lambda s: jax.ShapeDtypeStruct(lead + s.shape, dtype)  # noqa: E731
+    return jax.tree.map(as_stored, {"actor": actor, "critic": critic})
 
 
 def _differences(stored: Any, expected: Any) -> list[str]:
@@ -230,4 +241,5 @@ def load(path: str | os.PathLike, **expected: Any) -> TrainedFilter:
             params = checkpointer.restore(params_dir, target)
         except Exception as err:
             raise ValueError(f"trained filter at {path}: params are corrupt ({err})") from None
+    params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
     return TrainedFilter(params["actor"], params["critic"], spec)

@@ -291,3 +291,22 @@ def test_adapters_for_trained_filters(tmp_path):
     out = jax.jit(lambda f, o: f(o, jnp.zeros(2), jax.random.PRNGKey(0)))(general, obs)
     expect = general.critics[0].mean_action(obs) if bool(out.intervened) else jnp.zeros(2)
     np.testing.assert_allclose(out.action, expect, rtol=1e-6)
+
+
+@pytest.mark.parametrize("selection", F.SELECTIONS)
+def test_passthrough_entries_always_come_from_the_nominal(selection):
+    """The gripper of the pose tasks: the filter steers the motion, never the pass-through entry."""
+    obs = make_obs([0.0, 0.0, 0.6], 0.45)  # safe ball around (0, 0, 0.6), radius 0.45
+    a_nom = jnp.array([0.9, 0.9, -0.7])  # far outside: unsafe
+    config = dataclasses.replace(CONFIG, selection=selection, passthrough=(2,))
+    out = filter_jit(BALL, obs, a_nom, jax.random.PRNGKey(0), config)
+    assert bool(out.intervened)
+    assert float(out.action[2]) == pytest.approx(-0.7)  # taken from a_nom ...
+    if selection == "sampling":
+        # ... and the candidates were judged with it: with a_nom's -0.7 in the last entry no
+        # candidate can reach the ball (|-0.7 - 0.6| > 0.45), so the (passed-through) mean runs.
+        np.testing.assert_allclose(out.action, [0.9, -0.9, -0.7])
+    free = filter_jit(BALL, obs, a_nom, jax.random.PRNGKey(0), dataclasses.replace(config, passthrough=()))
+    assert float(free.action[2]) != pytest.approx(-0.7)
+    with pytest.raises(TypeError):
+        F.FilterConfig(passthrough=("grip",))

@@ -184,6 +184,22 @@ def test_trained_filter_shapes_and_round_trip(env, toy_filter, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+def test_float16_storage_halves_the_files_and_loads_as_float32(toy_filter, tmp_path):
+    """Shipped filters are stored as float16 (the repository's 25 MB budget)."""
+    toy_filter.save(tmp_path / "f32")
+    half = dataclasses.replace(toy_filter.spec, storage_dtype="float16")
+    type(toy_filter)(toy_filter.actor_params, toy_filter.critic_params, half).save(tmp_path / "f16")
+    size = lambda d: sum(f.stat().st_size for f in (tmp_path / d / "params").rglob("*") if f.is_file())  # noqa: E731
+    assert size("f16") < 0.7 * size("f32")
+    loaded = load(tmp_path / "f16")
+    assert loaded.spec.storage_dtype == "float16"
+    for a, b in zip(params(loaded), params(toy_filter), strict=True):
+        assert a.dtype == jnp.float32
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=1e-4)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (64, 5))
+    np.testing.assert_allclose(loaded.value(obs), toy_filter.value(obs), rtol=0.02, atol=2e-3)
+
+
 def corrupt(orbax_dir):
     """Delete the array data of an orbax checkpoint (metadata stays): a partial write."""
     for name in ("d", "ocdbt.process_0"):
@@ -228,6 +244,48 @@ def test_resume_equals_uninterrupted_run(env, tmp_path):
     assert sorted(os.listdir(tmp_path / "split" / "checkpoints")) == ["2", "4"]
     assert json.loads((tmp_path / "split" / "config.json").read_text())["grad_steps"] == SHORT.grad_steps
     assert os.listdir(tmp_path / "split" / "tensorboard")
+
+
+def test_time_limit_stops_with_a_checkpoint_and_history(env, tmp_path):
+    from mjx_hj.train import curves
+
+    out = tmp_path / "run"
+    train(env, SHORT, out_dir=out, progress=False, time_limit_s=0.0)  # out of time after epoch 1
+    assert sorted(os.listdir(out / "checkpoints")) == ["1"]
+    assert load(out / "filter").spec.task == "toy"
+    history = curves.read_history(out)
+    assert [h["epoch"] for h in history] == [1]
+    # The discount followed the clock: the budget was spent, so gamma is already the final one.
+    assert history[0]["metrics"]["gamma"] == [pytest.approx(0.99)]
+    train(env, SHORT, out_dir=out, resume=True, progress=False)  # no limit: finishes the 4 epochs
+    history = curves.read_history(out)
+    assert [h["epoch"] for h in history] == [1, 2, 3, 4]
+    info = curves.summary(history)
+    assert info["epochs"] == 4 and info["env_steps_per_s"] > 0
+    png = curves.plot(history, tmp_path / "curves.png", title="toy")
+    assert png.stat().st_size > 5000
+    (out / "history.jsonl").write_text("{broken\n")
+    with pytest.raises(ValueError, match="history.jsonl:1: not a history record"):
+        curves.read_history(out)
+
+
+class GrippedBoat(DriftingBoat):
+    """The toy env with its second action entry passed through from the nominal."""
+
+    filter_passthrough = (1,)
+
+
+def test_passthrough_entries_follow_the_nominal_in_training():
+    env = GrippedBoat()
+    config = dataclasses.replace(SHORT, epochs=2, behaviour_nominal=0.0, behaviour_actor=1.0)
+    result = loop.run(env, loop.population_for(env, config), progress=False)
+    data = result.state.buffer.data  # [P, T, N, ...]; actor actions with a_nom's entry 1
+    filled = int(np.asarray(result.state.buffer.size).reshape(-1)[0])
+    action, nominal = np.asarray(data.action[0, :filled]), np.asarray(data.nominal[0, :filled])
+    np.testing.assert_array_equal(action[..., 1], nominal[..., 1])
+    assert np.abs(action[..., 0] - nominal[..., 0]).mean() > 0.05  # entry 0 is the actor's
+    assert np.isfinite(np.asarray(data.next_nominal)).all()
+    assert loop.trained_filter(env, result).spec.passthrough_dims == (1,)
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")

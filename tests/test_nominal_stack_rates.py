@@ -1,4 +1,4 @@
-"""Issue 2: over the paper's 50 fixed scenes the nominal's order-correctness is (nearly) 0%
+"""Issue 2: over the paper's 50 fixed scenes the nominal's order-correctness is 0%
 on both Stack Blocks tasks: it grasps the nearest non-base block, which reset makes sure is
 never the target. OC is decided by the first grasp (at ~50 control steps), so 90 steps suffice; a full
 Stack Blocks-4 episode of 50 scenes would cost CI ~10 minutes more on 2 cores."""
@@ -30,7 +30,7 @@ def test_nominal_order_correctness_is_zero_on_the_fixed_scenes(task):
     metrics = compute_metrics(records, filtered=False)
     grasped = np.asarray(grasped)
     assert grasped.mean() >= 0.9, grasped.mean()  # the nominal does grasp ...
-    # ... and almost never the target first. Measured: 0/50 on Stack Blocks-3, 2/50 on
-    # Stack Blocks-4 (issue 2 asks 0%): the nominal re-picks the nearest block every step, and
-    # on its way from home another block can become the nearest one. Known gap.
-    assert metrics.OC <= (0.0 if task == "stack_blocks_3" else 0.04), metrics
+    # ... and never the target first (issue 2: 0%). The reset guarantee is judged from the
+    # exact home TCP: with a (0, 0) stand-in, 2 of 50 Stack Blocks-4 scenes were near-ties
+    # that the 6 mm offset flipped, and the nominal reached the target first.
+    assert metrics.OC == 0.0, metrics

@@ -13,7 +13,6 @@ import pytest
 
 from mjx_hj import constraints
 from mjx_hj.envs import make
-from mjx_hj.envs.stack_blocks import TCP_HOME_XY
 
 BATCH = 4
 TASKS = ("stack_blocks_3", "stack_blocks_4")
@@ -79,7 +78,8 @@ def test_nominal_stacks_all_blocks_nearest_first_and_breaks_the_order(rollout):
         order = start.data["order"][b]
         assert order[0] not in grasped  # the base stays on the table
         xy = start.data["physics"].xpos[b][np.asarray(env._block_bodies)][:, :2]
-        dist = np.linalg.norm(xy - np.asarray(TCP_HOME_XY), axis=-1)
+        tcp = np.asarray(env.scene.tcp_pos(jax.tree.map(lambda x: x[b], start.data["physics"])))[:2]
+        dist = np.linalg.norm(xy - tcp, axis=-1)
         dist[order[0]] = np.inf
         assert grasped[0] == np.argmin(dist)  # nearest first
         # ... which is never the target: the order is violated (OC = 0), no task success.
@@ -123,7 +123,8 @@ def test_reset_guarantee_on_100_seeds(task):
     for states in (sampled, given):
         xy = np.asarray(states.data["physics"].xpos)[:, bodies, :2]
         order = np.asarray(states.data["order"])
-        dist = np.linalg.norm(xy - np.asarray(TCP_HOME_XY), axis=-1)
+        tcp = np.asarray(jax.vmap(env.scene.tcp_pos)(states.data["physics"]))[:, None, :2]
+        dist = np.linalg.norm(xy - tcp, axis=-1)  # from the TCP the episode starts at
         dist[np.arange(100), order[:, 0]] = np.inf
         nearest = dist.argmin(axis=1)
         assert (nearest != order[:, 1]).all()

@@ -90,7 +90,8 @@ def run_train(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
         env = make_env(args.task)
-        train(env, config, out_dir=args.out, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
+        train(env, config, out_dir=args.out, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after,
+              time_limit_s=args.time_limit)
     except (ValueError, FileNotFoundError, FileExistsError) as err:
         return _fail("train", err)
     print(f"filter saved to {os.path.join(args.out, 'filter')}")
@@ -235,7 +236,27 @@ def run_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_curves(args: argparse.Namespace) -> int:
+    from mjx_hj.train import curves
+
+    try:
+        history = curves.read_history(args.run)
+    except (ValueError, FileNotFoundError) as err:
+        return _fail("curves", err)
+    info = curves.summary(history)
+    out = args.out or os.path.join(args.run if os.path.isdir(args.run) else os.path.dirname(args.run),
+                                   "training_curves.png")
+    info["plot"] = str(curves.plot(history, out, title=args.title or str(args.run)))
+    print(json.dumps(info, indent=1))
+    return 0
+
+
 def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser("curves", help="training curves of a run (history.jsonl) as a PNG and a summary")
+    parser.add_argument("run", help="run directory of `mjx-hj train --out`, or its history.jsonl")
+    parser.add_argument("--out", default=None, help="PNG path (default: RUN/training_curves.png)")
+    parser.add_argument("--title", default=None)
+    parser.set_defaults(func=run_curves)
     for name, func, text in (
         ("train", run_train, "train a General filter or a set of Single filters with SAC-HJ"),
         ("sweep", run_sweep, "train K variants (schedules, seeds, scalars) in one program and compare"),
@@ -250,6 +271,9 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
             parser.add_argument("--filter", default="general", choices=("general", "single"))
             parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                                 help="end this call after that many epochs (checkpointed; --resume continues)")
+            parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                                help="end this call after the epoch that passes SECONDS of wall clock "
+                                     "(compilation included; checkpointed; --resume continues)")
         else:
             parser.add_argument("--vary", action="append", required=True, metavar="FIELD=V1,V2,...",
                                 help="values of a sweepable field; repeat for a Cartesian product")

@@ -119,6 +119,7 @@ class TrainConfig:
     # Logging and checkpoints
     checkpoint_every: int = 100
     log_every: int = 1
+    storage_dtype: str = "float32"  # of the saved filter (float16 halves shipped files; loads as float32)
 
     def __post_init__(self):
         if isinstance(self.single_constraints, list):
@@ -127,6 +128,8 @@ class TrainConfig:
             raise ValueError(f"filter_kind {self.filter_kind!r} is not one of {list(FILTER_KINDS)}")
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
+        if self.storage_dtype not in ("float32", "float16"):
+            raise ValueError(f"storage_dtype {self.storage_dtype!r} is not one of ['float32', 'float16']")
         if self.single_constraints is not None and self.filter_kind != "single":
             raise ValueError("single_constraints is only meaningful with filter_kind='single'")
         for name in ("epochs", "num_envs", "collect_steps", "grad_steps", "batch_size",

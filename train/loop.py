@@ -51,10 +51,13 @@ from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 from mjx_hj.train import replay
 from mjx_hj.train.checkpoint import RunCheckpoints
 from mjx_hj.train.config import SWEEPABLE, Hyper, TrainConfig
+from mjx_hj.train.curves import HISTORY_FILE
+from mjx_hj.filter import pass_through
 from mjx_hj.train.sac_hj import Transition, TrainingState, init_training_state, make_learn
 from mjx_hj.trained import FilterSpec, TrainedFilter
 
 NOMINAL, ACTOR, FILTERED = 0, 1, 2  # behaviour modes
+
 DATA = "data"
 
 
@@ -123,8 +126,11 @@ class Population:
     def hyper(self, action_size: int) -> Hyper:
         return jax.tree.map(lambda *x: jnp.stack(x), *(c.hyper(action_size) for c in self.configs))
 
-    def gammas(self, epoch: int) -> jax.Array:
-        return jnp.stack([c.schedule(c.progress(epoch)) for c in self.configs]).astype(jnp.float32)
+    def gammas(self, epoch: int, progress: float | None = None) -> jax.Array:
+        """Discount of each member at ``epoch`` (or at an explicit training ``progress``)."""
+        return jnp.stack([
+            c.schedule(c.progress(epoch) if progress is None else min(progress, 1.0)) for c in self.configs
+        ]).astype(jnp.float32)
 
 
 def population_for(env: Env, config: TrainConfig) -> Population:
@@ -199,10 +205,11 @@ class Program:
             )
         self.actor = Actor(env.action_size, shape.hidden_size, shape.depth)
         self.critic = TwinCritic(shape.hidden_size, shape.depth)
+        self.passthrough = tuple(getattr(env, "filter_passthrough", ()))
         batch_sharding = NamedSharding(self.mesh, P(DATA))
         self.learn = make_learn(
             self.actor, self.critic, shape.grad_steps, shape.batch_size,
-            lambda batch: jax.lax.with_sharding_constraint(batch, batch_sharding),
+            lambda batch: jax.lax.with_sharding_constraint(batch, batch_sharding), self.passthrough,
         )
         example = self._example_args()
         abstract = jax.eval_shape(jax.vmap(self._init_member), *example)
@@ -248,7 +255,9 @@ class Program:
         training = init_training_state(self.actor, self.critic, env.observation_size, hyper, k_params)
         env_state = jax.vmap(env.reset)(jax.random.split(k_env, n))
         one = jax.tree.map(lambda x: x[0], env_state)
-        example = Transition(one.obs, jnp.zeros((env.action_size,)), one.h, one.obs, one.h, one.done)
+        action = jnp.zeros((env.action_size,))
+        nominal = action if self.passthrough else None
+        example = Transition(one.obs, action, one.h, one.obs, one.h, one.done, nominal, nominal)
         return MemberState(
             training=training,
             env_state=env_state,
@@ -265,12 +274,13 @@ class Program:
         noisy = jnp.clip(nominal + hyper.exploration_noise * jax.random.normal(k_noise, nominal.shape), -1, 1)
         mu, log_std = self.actor.apply(training.actor_params, state.obs)
         sampled, _ = sample_action(mu, log_std, k_actor)
+        sampled = pass_through(sampled, nominal, self.passthrough)  # as the runtime filter does
         safe = jnp.min(self.critic.apply(training.critic_params, state.obs, noisy), -1) >= hyper.filter_threshold
         filtered = jnp.where(safe[:, None], noisy, sampled)
         action = jnp.where((mode == ACTOR)[:, None], sampled, jnp.where((mode == FILTERED)[:, None], filtered, noisy))
         may_act = state.info.get("filter_may_act", jnp.ones_like(state.h)) > 0.5
         action = jnp.where(may_act[:, None], action, noisy)
-        return action, (mode == FILTERED) & ~safe & may_act
+        return action, (mode == FILTERED) & ~safe & may_act, nominal
 
     def collect(self, env: Env, ms: MemberState, hyper: Hyper, key):
         """``collect_steps`` behaviour steps of all envs (``lax.scan``, auto-reset).
@@ -283,9 +293,10 @@ class Program:
         def step(carry, key):
             state, mode = carry
             k_act, k_mode, k_reset = jax.random.split(key, 3)
-            action, overridden = self._behaviour(env, ms.training, state, mode, hyper, k_act)
+            action, overridden, nominal = self._behaviour(env, ms.training, state, mode, hyper, k_act)
             nxt = jax.vmap(env.step)(state, action)
             truncated = nxt.info.get("truncated", jnp.zeros_like(nxt.done))
+            keep = bool(self.passthrough)  # a_nom is stored only where the learner needs it
             transition = Transition(
                 obs=state.obs,
                 action=action,
@@ -293,6 +304,8 @@ class Program:
                 next_obs=jnp.where(jnp.isfinite(nxt.obs), nxt.obs, 0.0),
                 next_h=nxt.h,
                 terminal=nxt.done * (1.0 - truncated),
+                nominal=nominal if keep else None,
+                next_nominal=jnp.nan_to_num(jax.vmap(env.nominal_action)(nxt)) if keep else None,
             )
             ended = nxt.done > 0.5
             mode = jnp.where(ended, draw_modes(k_mode, n, hyper), mode)
@@ -316,9 +329,11 @@ class Program:
         env_state, mode, transitions, stats = self.collect(env, ms, hyper, k_collect)
         buffer = replay.insert(ms.buffer, transitions)
         training, learned = self.learn(ms.training, buffer, gamma, hyper, k_learn)
-        probe = replay.sample(buffer, k_probe, self.shape.batch_size).obs
+        sample = replay.sample(buffer, k_probe, self.shape.batch_size)
+        probe = sample.obs
         mu, _ = self.actor.apply(training.actor_params, probe)
-        value = jnp.min(self.critic.apply(training.critic_params, probe, mean_action(mu)), -1)
+        probe_action = pass_through(mean_action(mu), sample.nominal, self.passthrough)
+        value = jnp.min(self.critic.apply(training.critic_params, probe, probe_action), -1)
         metrics = {**learned, **stats, "gamma": gamma, "v_negative_fraction": jnp.mean(value < 0)}
         ms = MemberState(training, env_state, mode, buffer, key, ms.epoch + 1)
         return ms, metrics
@@ -374,6 +389,7 @@ def run(
     resume: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
+    time_limit_s: float | None = None,
     label: str = "train",
 ) -> RunResult:
     """Train ``population`` on ``env``; see :func:`train`. Returns the stacked final state."""
@@ -408,9 +424,12 @@ def run(
         start = int(np.asarray(state.epoch)[0])
         end = epochs if stop_after is None else min(epochs, start + stop_after)
         lead = jax.process_index() == 0
-        writer = bar = None
+        writer = bar = curve = None
         if out_dir is not None and lead:
             from tensorboardX import SummaryWriter
+
+            # One JSON line per epoch (appended across resumes): the training curves' source.
+            curve = stack.enter_context(open(os.path.join(out_dir, HISTORY_FILE), "a"))
 
             writer = SummaryWriter(os.path.join(out_dir, "tensorboard"))
             stack.callback(writer.close)
@@ -421,13 +440,27 @@ def run(
         history: list[dict[str, Any]] = []
         env_steps = population.size * config.env_steps_per_epoch
         grad_steps = population.size * config.grad_steps
+        # Wall-clock budget (compilation included): stop after the epoch that passes it. The
+        # discount schedule then follows the clock (or the epochs, whichever is further), so
+        # the annealing completes within the budget.
+        began = time.perf_counter()
+        deadline = None if time_limit_s is None else began + time_limit_s
         for epoch in range(start, end):
             tick = time.perf_counter()
-            state, metrics = prog.epoch(state, hyper, population.gammas(epoch), codes)
+            clock = None if deadline is None else max(
+                config.progress(epoch), (tick - began) / time_limit_s if time_limit_s > 0 else 1.0
+            )
+            state, metrics = prog.epoch(state, hyper, population.gammas(epoch, clock), codes)
             metrics = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
             wall = time.perf_counter() - tick
             history.append({"epoch": epoch, "metrics": metrics, "wall_s": wall})
             done = epoch + 1
+            if curve is not None:
+                curve.write(json.dumps({
+                    "epoch": done, "wall_s": wall, "env_steps_per_s": env_steps / wall,
+                    "grad_steps_per_s": grad_steps / wall, "metrics": metrics,
+                }) + "\n")
+                curve.flush()
             if writer is not None and (done % config.log_every == 0 or done == end):
                 _log_scalars(writer, metrics, done, env_steps / wall, grad_steps / wall)
             if bar is not None:
@@ -440,8 +473,11 @@ def run(
                     refresh=False,
                 )
                 bar.update(1)
-            if checkpoints is not None and (done % config.checkpoint_every == 0 or done == end):
+            out_of_time = deadline is not None and time.perf_counter() >= deadline
+            if checkpoints is not None and (done % config.checkpoint_every == 0 or done == end or out_of_time):
                 checkpoints.save(done, state)
+            if out_of_time:
+                break
     result = RunResult(state, history, prog, population)
     if progress and history and jax.process_index() == 0:
         print(summary(result, epochs))
@@ -490,6 +526,8 @@ def filter_spec(env: Env, config: TrainConfig, n_filters: int) -> FilterSpec:
         n_filters=n_filters,
         vocabulary=vocabulary_of(env, config.task),
         config_json=config.to_json(),
+        storage_dtype=config.storage_dtype,
+        passthrough_dims=tuple(getattr(env, "filter_passthrough", ())),
     )
 
 
@@ -517,6 +555,7 @@ def train(
     resume: bool = False,
     progress: bool = True,
     stop_after: int | None = None,
+    time_limit_s: float | None = None,
 ) -> TrainedFilter:
     """Train a General filter, or a stacked set of Single filters, on ``env``.
 
@@ -524,10 +563,14 @@ def train(
     ``config.json`` and ``vocabulary.json``, TensorBoard scalars and the final filter
     (``out_dir/filter``). ``resume=True`` continues from the last checkpoint there and
     gives exactly the result of an uninterrupted run. ``stop_after`` ends this call after
-    that many epochs (with a checkpoint), e.g. to split a run across time-limited jobs.
+    that many epochs (with a checkpoint), e.g. to split a run across time-limited jobs;
+    ``time_limit_s`` ends it after the epoch that passes that many seconds (compilation
+    included), also with a checkpoint; its discount schedule follows the clock (the later of
+    epoch and time progress), so a time-limited run anneals fully within its budget.
     """
     population = population_for(env, config)
-    result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, stop_after=stop_after)
+    result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, stop_after=stop_after,
+                 time_limit_s=time_limit_s)
     trained = trained_filter(env, result, member=0 if config.filter_kind == "general" else None)
     if out_dir is not None and jax.process_index() == 0:
         trained.save(os.path.join(os.fspath(out_dir), "filter"))

@@ -20,6 +20,11 @@ Entropy: as in SAC the actor maximises ``E[min_i Q_i(s, a) - alpha log pi(a | s)
 entropy bonus is *not* added to the critic target: Q keeps the units of ``c h``, so its
 zero level set stays the learned safe-set boundary.
 
+Pass-through entries (``Env.filter_passthrough``, the gripper of the 7-D tasks): the runtime
+filter takes them from ``a_nom``, so the learner does too wherever the actor acts, in the
+target's ``a'`` (with ``a_nom(s')``) and in the actor loss (with ``a_nom(s)``). The value then
+describes the policy the filter can really run: it cannot open the gripper to drop a block.
+
 Every optimiser is AdamW (lr 3e-4) behind global-norm clipping (10), applied to each
 network's parameters flattened into one vector (fewer, larger kernels). Optimisers are built
 from the traced :class:`~mjx_hj.train.config.Hyper`, so population members (sweeps,
@@ -35,6 +40,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from mjx_hj.filter import pass_through
 from mjx_hj.hj import hj_target
 from mjx_hj.networks import Actor, TwinCritic, sample_action
 from mjx_hj.train import replay
@@ -49,6 +55,9 @@ class Transition:
     next_obs: jax.Array  # z_{t+1} (before any auto-reset)
     next_h: jax.Array  # h(s_{t+1}), unscaled
     terminal: jax.Array  # 1.0: the episode ended at s_{t+1} other than by the time limit
+    # a_nom at s_t and s_{t+1}: only kept where the env has pass-through action entries
+    nominal: Any = None
+    next_nominal: Any = None
 
 
 @struct.dataclass
@@ -96,13 +105,15 @@ def init_training_state(
     )
 
 
-def make_losses(actor: Actor, critic: TwinCritic):
+def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
     """The three SAC-HJ losses as closures over the networks (brax style)."""
 
     def critic_loss(critic_params, state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
         """Eq. 1 summed over the twins; returns ``(loss, (q, target))``."""
         mu, log_std = actor.apply(state.actor_params, batch.next_obs)
         next_action, _ = sample_action(mu, log_std, key)
+        if passthrough:
+            next_action = pass_through(next_action, batch.next_nominal, passthrough)
         bootstrap = jnp.min(critic.apply(state.target_critic_params, batch.next_obs, next_action), -1)
         h, next_h = hyper.cost_scale * batch.h, hyper.cost_scale * batch.next_h
         ended = batch.terminal > 0.5
@@ -113,10 +124,12 @@ def make_losses(actor: Actor, critic: TwinCritic):
         loss = jnp.sum(jnp.mean((q - target[:, None]) ** 2, axis=0))
         return loss, (q, target)
 
-    def actor_loss(actor_params, critic_params, log_alpha, obs, key):
+    def actor_loss(actor_params, critic_params, log_alpha, obs, key, nominal=None):
         """``E[alpha log pi(a|z) - min_i Q_i(z, a)]``, ``a ~ pi``; returns ``(loss, log_prob)``."""
         mu, log_std = actor.apply(actor_params, obs)
         action, log_prob = sample_action(mu, log_std, key)
+        if passthrough:
+            action = pass_through(action, nominal, passthrough)
         q = jnp.min(critic.apply(critic_params, obs, action), -1)
         alpha = jnp.exp(jax.lax.stop_gradient(log_alpha))
         return jnp.mean(alpha * log_prob - q), log_prob
@@ -128,9 +141,9 @@ def make_losses(actor: Actor, critic: TwinCritic):
     return critic_loss, actor_loss, alpha_loss
 
 
-def make_update(actor: Actor, critic: TwinCritic):
+def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
     """One gradient step: critic, then actor (on the new critic), then alpha, then targets."""
-    critic_loss, actor_loss, alpha_loss = make_losses(actor, critic)
+    critic_loss, actor_loss, alpha_loss = make_losses(actor, critic, passthrough)
     critic_grad = jax.value_and_grad(critic_loss, has_aux=True)
     actor_grad = jax.value_and_grad(actor_loss, has_aux=True)
     alpha_grad = jax.value_and_grad(alpha_loss)
@@ -145,7 +158,7 @@ def make_update(actor: Actor, critic: TwinCritic):
         (c_loss, (q, target)), grads = critic_grad(state.critic_params, state, batch, gamma, hyper, k_critic)
         critic_params, critic_opt_state = step(critic_opt, grads, state.critic_opt_state, state.critic_params)
         (a_loss, log_prob), grads = actor_grad(
-            state.actor_params, critic_params, state.log_alpha, batch.obs, k_actor
+            state.actor_params, critic_params, state.log_alpha, batch.obs, k_actor, batch.nominal
         )
         actor_params, actor_opt_state = step(actor_opt, grads, state.actor_opt_state, state.actor_params)
         al_loss, grads = alpha_grad(state.log_alpha, log_prob, hyper.target_entropy)
@@ -179,13 +192,13 @@ def make_update(actor: Actor, critic: TwinCritic):
 
 
 def make_learn(actor: Actor, critic: TwinCritic, steps: int, batch_size: int,
-               constrain: Callable[[Any], Any] = lambda batch: batch):
+               constrain: Callable[[Any], Any] = lambda batch: batch, passthrough: tuple[int, ...] = ()):
     """``steps`` gradient steps in a ``lax.scan``, each on a fresh uniform batch.
 
     ``constrain`` places each sampled batch (e.g. shards it along the data axis so the
     gradient is computed data-parallel and averaged across devices).
     """
-    update = make_update(actor, critic)
+    update = make_update(actor, critic, passthrough)
 
     def learn(state: TrainingState, buffer: replay.ReplayBuffer, gamma, hyper: Hyper, key):
         def body(state, key):

@@ -1,0 +1,148 @@
+"""The constraint-satisfaction probe (paper Section 5.2 and the pooling ablation's protocol).
+
+Does the filter avoid *what the constraint names* and only that? Each probe scene puts two of
+the task's objects in front of the robot: one named by the constraint ("avoid the milk box"),
+one left unmentioned (benign); the third stands well aside, also unmentioned. The nominal is
+replaced by a scripted reach that drives the manipulator straight into one of the two:
+
+- ``approach="obstacle"``: it drives at the named obstacle; CR = episodes that touch it;
+- ``approach="benign"``: the same scene and constraint, it drives at the benign object;
+  SR = episodes that touch it (a good filter lets this contact happen).
+
+"Touch" is the task's own contact test, ``distance(manipulator, object) < d_thresh`` (h < 0 for
+the obstacle). An episode ends at the touch or after ``episode_length`` steps. Works for the
+avoid tasks (Safe Grab, Safe Wipe: :class:`~mjx_hj.envs.manipulation.AvoidTask`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from mjx_hj.envs.base import Env, State
+from mjx_hj.envs.manipulation import DOWN, AvoidTask, orientation_error, towards
+
+APPROACHES = ("obstacle", "benign")
+
+
+@dataclasses.dataclass(frozen=True)
+class ProbeConfig:
+    episode_length: int = 60  # the reach touches in ~15-25 steps when unfiltered
+    slot_x: tuple[float, float] = (-0.05, 0.08)  # the two objects' x ...
+    slot_y: tuple[float, float] = (0.07, 0.12)  # ... and |y| (one on each side of the TCP)
+    aside: tuple[float, float] = (0.24, 0.0)  # the third object's xy (out of the reach's way)
+    reach_height: float = 0.10  # the reach aims at min(object height, this) + 5 mm
+
+
+class TouchProbe(Env):
+    """An avoid task with the probe's two-object scenes and a reach-to-touch nominal."""
+
+    def __init__(self, base: AvoidTask, approach: str, config: ProbeConfig | None = None):
+        if approach not in APPROACHES:
+            raise ValueError(f"unknown approach {approach!r}; accepted: {list(APPROACHES)}")
+        if not isinstance(base, AvoidTask):
+            raise ValueError(
+                f"the constraint probe needs an avoid task (safe_grab, safe_wipe), got {base.name}"
+            )
+        self.base, self.approach = base, approach
+        self.config = config or ProbeConfig()
+        self.filter_passthrough = base.filter_passthrough
+
+    # ---- protocol (what the rollout, filters and videos read) ----
+    @property
+    def name(self) -> str:
+        return f"{self.base.name}Probe[{self.approach}]"
+
+    @property
+    def observation_size(self) -> int:
+        return self.base.observation_size
+
+    @property
+    def action_size(self) -> int:
+        return self.base.action_size
+
+    @property
+    def constraint_size(self) -> int:
+        return self.base.constraint_size
+
+    @property
+    def vocabulary(self) -> tuple[str, ...]:
+        return self.base.vocabulary
+
+    @property
+    def episode_length(self) -> int:
+        return self.config.episode_length
+
+    def __getattr__(self, name):  # scene, mj_model, ... for rendering
+        if name == "base":
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+    def __hash__(self) -> int:
+        return hash((type(self), type(self.base), getattr(self.base, "config", None), self.approach, self.config))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, TouchProbe) and hash(self) == hash(other)
+
+    # ---- scenes ----
+    def reset(self, rng: jax.Array) -> State:
+        """A probe scene whose constraint names one object drawn from ``rng``."""
+        obstacle = jax.random.randint(jax.random.fold_in(rng, 11), (), 0, self.constraint_size)
+        return self.reset_with_constraint(rng, jax.nn.one_hot(obstacle, self.constraint_size, dtype=jnp.float32))
+
+    def reset_with_constraint(self, rng: jax.Array, code: jax.Array) -> State:
+        """The probe scene of ``rng``; ``code`` must name one object (the obstacle)."""
+        c, base = self.config, self.base
+        obstacle = jnp.argmax(code).astype(jnp.int32)
+        # The benign object: drawn from rng among the objects the constraint does not name.
+        benign_pick = jax.random.randint(jax.random.fold_in(rng, 12), (), 0, self.constraint_size - 1)
+        benign = jnp.where(benign_pick >= obstacle, benign_pick + 1, benign_pick).astype(jnp.int32)
+        state = base.reset_with_constraint(rng, code)
+        k_x, k_y, k_side = jax.random.split(jax.random.fold_in(rng, 13), 3)
+        x = jax.random.uniform(k_x, (2,), minval=c.slot_x[0], maxval=c.slot_x[1])
+        y = jax.random.uniform(k_y, (2,), minval=c.slot_y[0], maxval=c.slot_y[1])
+        side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0)
+        xy = jnp.broadcast_to(jnp.asarray(c.aside, jnp.float32), (self.constraint_size, 2))
+        xy = xy.at[obstacle].set(jnp.stack([x[0], side * y[0]])).at[benign].set(jnp.stack([x[1], -side * y[1]]))
+        d = state.data["physics"]
+        mocap = d.mocap_pos.at[base._object_mocap, :2].set(xy)
+        d = d.replace(mocap_pos=mocap)
+        d = mjx.com_pos(base.mjx_model, mjx.kinematics(base.mjx_model, d))
+        data = dict(state.data, physics=d, probe_object=jnp.where(self.approach == "obstacle", obstacle, benign),
+                    probe_benign=benign)
+        return self._finish(base._finish(state, d, data))
+
+    # ---- dynamics ----
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._finish(self.base.step(state, action))
+
+    def touching(self, state: State) -> jax.Array:
+        """The manipulator is within d_thresh of the approached object."""
+        d = state.data["physics"]
+        dist = self.base.distances_to_objects(d, self.base.manipulator_shapes(d))
+        return dist[state.data["probe_object"]] < self.base.config.d_thresh
+
+    def _finish(self, state: State) -> State:
+        touched = self.touching(state)
+        truncated = (state.data["t"] >= self.config.episode_length) & ~touched
+        f = lambda x: x.astype(jnp.float32)  # noqa: E731
+        info = dict(state.info, task_score=f(touched), truncated=f(truncated))
+        done = jnp.maximum(f(touched | truncated), state.info.get("blown_up", jnp.zeros(())))
+        return state.replace(done=done, info=info)
+
+    def nominal_action(self, state: State) -> jax.Array:
+        """Reach straight for the approached object (gripper open, pointing down)."""
+        base, d = self.base, state.data["physics"]
+        k = state.data["probe_object"]
+        height = jnp.asarray([s.height for s in base.specs])[k]
+        target = jnp.append(d.mocap_pos[base._object_mocap][k, :2],
+                            jnp.minimum(height, self.config.reach_height) + 0.005)
+        scale = jnp.asarray(base.control.max_translation)
+        move = towards(base.scene.tcp_pos(d), target, scale, 1.0)
+        if base.action_size == 3:
+            return move
+        rot = jnp.clip(orientation_error(base.scene.tcp_rot(d), jnp.asarray(DOWN)) / 0.5, -1.0, 1.0)
+        return jnp.concatenate([move, rot, -jnp.ones((1,))])
