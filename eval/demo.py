@@ -27,8 +27,7 @@ SHIPPED = REPO_ROOT / "checkpoints" / TASK / "general"
 
 
 def _row(name: str, selection, metrics, obs="gt") -> dict:
-    return {"filter": name, "selection": selection, "obs": obs, "SR": metrics.SR, "CR": metrics.CR,
-            "OC": metrics.OC, "IR": metrics.IR, "episodes": metrics.episodes, "blown_up": metrics.blown_up}
+    return {"filter": name, "selection": selection, "obs": obs, **metrics.as_dict()}
 
 
 def _video_scene(nominal, filtered) -> int:

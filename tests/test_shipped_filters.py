@@ -1,4 +1,4 @@
-"""The filters that ship with the repo load and fit the code's tasks (issue 5)."""
+"""The filters that ship with the repo load, fit the code's tasks, and work (issue 5)."""
 
 import mjx_hj  # noqa: F401
 
@@ -9,11 +9,20 @@ import pytest
 
 from mjx_hj import filter as safety
 from mjx_hj.envs import make
+from mjx_hj.train.config import TrainConfig
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+SHIPPED = sorted((p.parent.name, p.name) for p in CHECKPOINTS.glob("*/*") if (p / "spec.json").exists())
+BUDGET_MB = 25  # issue 5: all shipped checkpoints together
 
 
-@pytest.mark.parametrize("task,kind", [("safe_grab", "general")])
+def test_the_safe_grab_general_filter_ships_and_all_fit_the_budget():
+    assert ("safe_grab", "general") in SHIPPED
+    total = sum(f.stat().st_size for f in CHECKPOINTS.rglob("*") if f.is_file())
+    assert total < BUDGET_MB * 2**20, f"{total / 2**20:.1f} MB"
+
+
+@pytest.mark.parametrize("task,kind", SHIPPED)
 def test_shipped_filter_loads_and_matches_the_task(task, kind):
     path = CHECKPOINTS / task / kind
     trained = safety.load(str(path))
@@ -22,8 +31,28 @@ def test_shipped_filter_loads_and_matches_the_task(task, kind):
     assert (spec.task, spec.kind, spec.obs_mode) == (task, kind, "gt")
     assert spec.obs_size == env.observation_size and spec.action_size == env.action_size
     assert tuple(spec.vocabulary) == tuple(env.vocabulary)
-    training = json.loads((path / "training" / "config.json").read_text())
-    assert training["task"] == task and training["filter_kind"] == kind
+    assert spec.n_filters == (1 if kind == "general" else env.constraint_size)
+    # The training config is one this code accepts, for this task and kind.
+    config = TrainConfig.from_json((path / "config.json").read_text())
+    assert (config.task, config.filter_kind) == (task, kind)
+    assert (config.hidden_size, config.depth) == (spec.hidden_size, spec.depth)
+    assert (path / "training").is_dir()
+
+
+def test_short_demo_run_and_the_filter_collides_less_than_the_nominal(tmp_path, capsys):
+    """The README's main job on 4 of the fixed scenes: table, video, and the shipped filter's
+    collision rate below the nominal's (a behaviour test on a fixed subset)."""
+    from mjx_hj.cli import main
+
+    out = tmp_path / "demo"
+    assert main(["demo", "--scenes", "4", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| Nominal |" in printed and "General / Sampling" in printed
+    rows = {r["filter"]: r for r in json.loads((out / "results.json").read_text())["rows"]}
+    assert rows["nominal"]["CR"] > 0.5  # the nominal runs into designated objects ...
+    assert rows["general"]["CR"] < rows["nominal"]["CR"]  # ... the filter keeps it off more often
+    (video,) = out.glob("demo_scene*.mp4")
+    assert video.stat().st_size > 10_000
 
 
 def test_demo_refuses_a_missing_checkpoint(tmp_path):
