@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Train the shipped GT filters of one kind (general | single) for all four tasks, the four
-# runs side by side on one GPU, each within a wall-clock budget, and lay them out as shipped:
+# runs side by side on one GPU, each within a wall-clock budget, and lay them out as shipped.
+# One kind per call: eight runs at once spent ~210 s of a 430 s budget compiling (16 host cores)
+# and then shared the GPU eight ways (BENCHMARKS.md, session 2). Output:
 #   OUT/<task>/<kind>/            the filter (params/, spec.json, config.json, vocabulary.json)
 #   OUT/<task>/<kind>/training/   history.jsonl, training_curves.png, run.json, train_log.txt
 # Usage: scripts/train_shipped.sh general|single OUT [SECONDS]

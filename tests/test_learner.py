@@ -255,11 +255,13 @@ def test_time_limit_stops_with_a_checkpoint_and_history(env, tmp_path):
     assert load(out / "filter").spec.task == "toy"
     history = curves.read_history(out)
     assert [h["epoch"] for h in history] == [1]
-    # The discount followed the clock: the budget was spent, so gamma is already the final one.
-    assert history[0]["metrics"]["gamma"] == [pytest.approx(0.99)]
-    train(env, SHORT, out_dir=out, resume=True, progress=False)  # no limit: finishes the 4 epochs
+    # The compiling first epoch does not advance the clock: gamma starts the schedule at 0.5.
+    assert history[0]["metrics"]["gamma"] == [pytest.approx(0.5)]
+    train(env, SHORT, out_dir=out, resume=True, progress=False, time_limit_s=600.0)
     history = curves.read_history(out)
     assert [h["epoch"] for h in history] == [1, 2, 3, 4]
+    gammas = [h["metrics"]["gamma"][0] for h in history]
+    assert gammas == sorted(gammas) and gammas[-1] > gammas[0]  # annealing went on after resume
     info = curves.summary(history)
     assert info["epochs"] == 4 and info["env_steps_per_s"] > 0
     png = curves.plot(history, tmp_path / "curves.png", title="toy")

@@ -441,16 +441,24 @@ def run(
         env_steps = population.size * config.env_steps_per_epoch
         grad_steps = population.size * config.grad_steps
         # Wall-clock budget (compilation included): stop after the epoch that passes it. The
-        # discount schedule then follows the clock (or the epochs, whichever is further), so
-        # the annealing completes within the budget.
-        began = time.perf_counter()
-        deadline = None if time_limit_s is None else began + time_limit_s
+        # discount schedule then follows the clock over the budget left after this call's first
+        # (compiling) epoch, from where a resumed run had got to, or the epochs if further ahead.
+        # (Counting compilation in made gamma reach 0.99 within 3 epochs when 8 runs compiled
+        # side by side for 200 s; the critic then locked into V < 0 everywhere: measured.)
+        deadline = None if time_limit_s is None else time.perf_counter() + time_limit_s
+        resumed_at = _last_progress(out_dir) if (resume and deadline is not None) else 0.0
+        clock_from = None
+        progress = None
         for epoch in range(start, end):
             tick = time.perf_counter()
-            clock = None if deadline is None else max(
-                config.progress(epoch), (tick - began) / time_limit_s if time_limit_s > 0 else 1.0
-            )
-            state, metrics = prog.epoch(state, hyper, population.gammas(epoch, clock), codes)
+            if deadline is not None:
+                progress = max(config.progress(epoch), resumed_at)
+                if clock_from is not None:
+                    spent = (tick - clock_from) / max(deadline - clock_from, 1e-9)
+                    progress = max(progress, resumed_at + (1.0 - resumed_at) * spent)
+            state, metrics = prog.epoch(state, hyper, population.gammas(epoch, progress), codes)
+            if clock_from is None:
+                clock_from = time.perf_counter()
             metrics = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
             wall = time.perf_counter() - tick
             history.append({"epoch": epoch, "metrics": metrics, "wall_s": wall})
@@ -459,6 +467,7 @@ def run(
                 curve.write(json.dumps({
                     "epoch": done, "wall_s": wall, "env_steps_per_s": env_steps / wall,
                     "grad_steps_per_s": grad_steps / wall, "metrics": metrics,
+                    "progress": config.progress(epoch) if progress is None else min(progress, 1.0),
                 }) + "\n")
                 curve.flush()
             if writer is not None and (done % config.log_every == 0 or done == end):
@@ -482,6 +491,21 @@ def run(
     if progress and history and jax.process_index() == 0:
         print(summary(result, epochs))
     return result
+
+
+def _last_progress(out_dir: str | None) -> float:
+    """The schedule progress of the last epoch logged in ``out_dir``'s history (0 if none)."""
+    path = None if out_dir is None else os.path.join(out_dir, HISTORY_FILE)
+    if path is None or not os.path.exists(path):
+        return 0.0
+    last = 0.0
+    with open(path) as f:
+        for line in f:
+            try:
+                last = float(json.loads(line).get("progress", last))
+            except (json.JSONDecodeError, TypeError, ValueError, AttributeError):
+                continue
+    return min(max(last, 0.0), 1.0)
 
 
 def _log_scalars(writer, metrics: dict[str, list], step: int, env_rate: float, grad_rate: float) -> None:
@@ -565,8 +589,9 @@ def train(
     gives exactly the result of an uninterrupted run. ``stop_after`` ends this call after
     that many epochs (with a checkpoint), e.g. to split a run across time-limited jobs;
     ``time_limit_s`` ends it after the epoch that passes that many seconds (compilation
-    included), also with a checkpoint; its discount schedule follows the clock (the later of
-    epoch and time progress), so a time-limited run anneals fully within its budget.
+    included), also with a checkpoint; its discount schedule then follows the clock over the
+    budget left after the first (compiling) epoch, so it anneals fully within the budget, and a
+    resumed time-limited run continues from the progress its history last logged.
     """
     population = population_for(env, config)
     result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, stop_after=stop_after,
