@@ -3,6 +3,7 @@
     mjx-hj eval --task safe_grab --filter general --selection sampling direct \\
         --ckpt checkpoints/safe_grab/general --out runs/eval/safe_grab_general
     mjx-hj eval --task safe_grab --filter nominal --out runs/eval/safe_grab_nominal
+    mjx-hj eval --task safe_grab --filter general --ckpt C --protocol constraint --out DIR
     mjx-hj report runs/eval/*          # paper Table 1 / Table 5 layout, ours (paper)
     mjx-hj bench filter [--json]       # paper Table 4 rows at batch 1
 

@@ -1,7 +1,10 @@
-"""Issue 2: over the paper's 50 fixed scenes the nominal's order-correctness is 0%
-on both Stack Blocks tasks: it grasps the nearest non-base block, which reset makes sure is
-never the target. OC is decided by the first grasp (at ~50 control steps), so 90 steps suffice; a full
-Stack Blocks-4 episode of 50 scenes would cost CI ~10 minutes more on 2 cores."""
+"""Issue 2: over the paper's 50 fixed scenes the nominal's first approach never grasps the
+target on either Stack Blocks task: it grasps the nearest non-base block, which reset makes
+sure is never the target. The first grasp comes at ~50 control steps, so 90 steps cover it;
+a full Stack Blocks-4 episode of 50 scenes would cost CI ~10 minutes more on 2 cores.
+Over full episodes (``mjx-hj eval --filter nominal``, RESULTS.md) OC is 2/48 (Stack Blocks-3)
+and 1/41 (Stack Blocks-4): in those scenes nothing was grasped by step 90 and the late first
+grasp (steps 96-103) took the target; this test does not cover that (open in issue 2)."""
 
 import mjx_hj  # noqa: F401
 
