@@ -2,7 +2,8 @@
 non-base blocks on the first control step when reset and step run in one ``jit(vmap(...))``,
 but not when the same reset and step run unbatched in one jit, or as ``jit(vmap(reset))`` then
 ``jit(vmap(step))``. Measured on the CPU, jax 0.10.2: block z after one step 0.186 / 0.186
-(launched) against 0.025 (at rest); a ``lax.optimization_barrier`` between reset and step, or
+(launched: straight up by 0.161 m, xy unchanged; the reset poses inside the fused program are
+right) against 0.025 (at rest); a ``lax.optimization_barrier`` between reset and step, or
 forcing every reset leaf to be batched, does not change it. The eval rollouts fuse reset and
 step this way, so their Stack Blocks episodes see it (late first grasps, blow-ups).
 
