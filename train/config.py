@@ -21,6 +21,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_hj import hj
+from mjx_hj.trained import STORAGE_DTYPES
 
 FILTER_KINDS = ("general", "single")
 OBS_MODES = ("gt", "vl", "toy")
@@ -128,8 +129,8 @@ class TrainConfig:
             raise ValueError(f"filter_kind {self.filter_kind!r} is not one of {list(FILTER_KINDS)}")
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
-        if self.storage_dtype not in ("float32", "float16"):
-            raise ValueError(f"storage_dtype {self.storage_dtype!r} is not one of ['float32', 'float16']")
+        if self.storage_dtype not in STORAGE_DTYPES:
+            raise ValueError(f"storage_dtype {self.storage_dtype!r} is not one of {list(STORAGE_DTYPES)}")
         if self.single_constraints is not None and self.filter_kind != "single":
             raise ValueError("single_constraints is only meaningful with filter_kind='single'")
         for name in ("epochs", "num_envs", "collect_steps", "grad_steps", "batch_size",

@@ -46,18 +46,17 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from mjx_hj import constraints
+from mjx_hj.filter import pass_through
 from mjx_hj.envs.base import Env, State, reset_where_done
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 from mjx_hj.train import replay
 from mjx_hj.train.checkpoint import RunCheckpoints
 from mjx_hj.train.config import SWEEPABLE, Hyper, TrainConfig
 from mjx_hj.train.curves import HISTORY_FILE
-from mjx_hj.filter import pass_through
 from mjx_hj.train.sac_hj import Transition, TrainingState, init_training_state, make_learn
 from mjx_hj.trained import FilterSpec, TrainedFilter
 
 NOMINAL, ACTOR, FILTERED = 0, 1, 2  # behaviour modes
-
 DATA = "data"
 
 

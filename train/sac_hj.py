@@ -112,8 +112,7 @@ def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
         """Eq. 1 summed over the twins; returns ``(loss, (q, target))``."""
         mu, log_std = actor.apply(state.actor_params, batch.next_obs)
         next_action, _ = sample_action(mu, log_std, key)
-        if passthrough:
-            next_action = pass_through(next_action, batch.next_nominal, passthrough)
+        next_action = pass_through(next_action, batch.next_nominal, passthrough)
         bootstrap = jnp.min(critic.apply(state.target_critic_params, batch.next_obs, next_action), -1)
         h, next_h = hyper.cost_scale * batch.h, hyper.cost_scale * batch.next_h
         ended = batch.terminal > 0.5
@@ -128,8 +127,7 @@ def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
         """``E[alpha log pi(a|z) - min_i Q_i(z, a)]``, ``a ~ pi``; returns ``(loss, log_prob)``."""
         mu, log_std = actor.apply(actor_params, obs)
         action, log_prob = sample_action(mu, log_std, key)
-        if passthrough:
-            action = pass_through(action, nominal, passthrough)
+        action = pass_through(action, nominal, passthrough)
         q = jnp.min(critic.apply(critic_params, obs, action), -1)
         alpha = jnp.exp(jax.lax.stop_gradient(log_alpha))
         return jnp.mean(alpha * log_prob - q), log_prob
