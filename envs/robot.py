@@ -17,6 +17,10 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mjx_hj.envs import mjx_solver_fix
+
+mjx_solver_fix.apply()  # before any scene is traced: MJX's elliptic line search can go NaN
+
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
 # mujoco_menagerie's home keyframe: gripper pointing down, in front of the base.

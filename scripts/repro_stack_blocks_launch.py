@@ -1,11 +1,16 @@
-"""Repro (open, issue 2): Stack Blocks-3 scene 4 of the fixed scenes (seed 7) launches its two
-non-base blocks on the first control step when reset and step run in one ``jit(vmap(...))``,
-but not when the same reset and step run unbatched in one jit, or as ``jit(vmap(reset))`` then
-``jit(vmap(step))``. Measured on the CPU, jax 0.10.2: block z after one step 0.186 / 0.186
-(launched: straight up by 0.161 m, xy unchanged; the reset poses inside the fused program are
-right) against 0.025 (at rest); a ``lax.optimization_barrier`` between reset and step, or
-forcing every reset leaf to be batched, does not change it. The eval rollouts fuse reset and
-step this way, so their Stack Blocks episodes see it (late first grasps, blow-ups).
+"""Repro (fixed, issue 2): Stack Blocks-3 scene 4 of the fixed scenes (seed 7) launched its two
+non-base blocks on the first control step when reset and step ran in one ``jit(vmap(...))``,
+but not when the same reset and step ran unbatched in one jit, or as ``jit(vmap(reset))`` then
+``jit(vmap(step))``. Measured on the CPU, jax 0.10.2, before the fix: block z after one step
+0.186 / 0.186 (launched: straight up by 0.161 m) against 0.025 (at rest).
+
+Cause: not the reset (its poses, contacts and warmstart are the same on every path) but MJX's
+elliptic-cone line search: at the third physics substep the squared tangential force at the
+full Newton step rounded below zero in float32, ``sqrt`` gave a NaN line-search cost, the solver
+took that step (true constraint cost 123 -> 487 instead of -> 22) and stopped on the negative
+improvement. Which program rounds below zero is down to XLA's fusion, hence the fused-only
+symptom. Fixed by ``mjx_hj.envs.mjx_solver_fix`` (applied on import of ``mjx_hj.envs.robot``):
+all three paths now print 0.025 for every block.
 
     python scripts/repro_stack_blocks_launch.py
 """
