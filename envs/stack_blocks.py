@@ -62,6 +62,8 @@ class StackBlocksConfig:
     # 10 ms physics, 5 substeps. Known issue: a block released onto the stack is at times thrown
     # off it (up to a flagged blow-up); 5 ms physics or 10 solver iterations did not cure it
     # (measured, see tests/test_stack_blocks.py). The nominal's retreat after release helps.
+    # The nominal opens ~7-8 mm above the block's resting height (the landing sinks ~2.5 mm in);
+    # a bouncing block can pass the stacked test at its apex and be counted (session 3 trace).
     scene: SceneOptions = SceneOptions()
     control: ControlConfig = ControlConfig()
     nominal: PickPlaceGains = PickPlaceGains()

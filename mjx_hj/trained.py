@@ -237,6 +237,10 @@ def load(path: str | os.PathLike, **expected: Any) -> TrainedFilter:
                 f"(hidden_size={spec.hidden_size}, depth={spec.depth}, obs_size={spec.obs_size}, "
                 f"action_size={spec.action_size}, n_filters={spec.n_filters}): " + "; ".join(differ[:8])
             )
+        # Restore onto this process's default device: the stored sharding names the device that
+        # saved it (a GPU for the shipped filters), which orbax refuses to map onto a CPU.
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device), target)
         try:
             params = checkpointer.restore(params_dir, target)
         except Exception as err:

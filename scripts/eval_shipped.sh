@@ -1,29 +1,34 @@
 #!/usr/bin/env bash
-# The GT evaluation of the shipped filters (RESULTS.md): per task the nominal, General
-# (Sampling and Actor), Single (Sampling) rows on the 50 fixed scenes, and for the avoid tasks the
-# constraint-satisfaction probe of the General filter; the four tasks side by side.
-# Usage: scripts/eval_shipped.sh CHECKPOINTS OUT [TASKS...]
+# The GT evaluation of the shipped filters (RESULTS.md): per task the nominal, General and Single
+# rows (Sampling and Actor) on the 50 fixed scenes, and for the avoid tasks the constraint-
+# satisfaction probe (General: Sampling and Actor; Single: Sampling).
+# Usage: [BATCH_SIZE=10] [PARALLEL=1] scripts/eval_shipped.sh CHECKPOINTS OUT [TASKS...]
+# Scenes run in jitted batches of BATCH_SIZE (10: Stack Blocks batches of 64 stall XLA on the
+# CPU, BENCHMARKS.md). PARALLEL=1 runs the tasks side by side (a GPU); default one after another.
 set -u
 ckpt=$1; out=$2; shift 2
 tasks=${*:-safe_grab safe_wipe stack_blocks_3 stack_blocks_4}
 run=${MJXHJ:-mjx-hj}
+bs="--batch-size ${BATCH_SIZE:-10}"
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.2}
+evaluate() {
+  local task=$1 log="$out/$1/eval_log.txt" start; start=$(date +%s); mkdir -p "$out/$task"
+  $run eval --task $task --filter nominal $bs --videos 0 --out "$out/$task/nominal" >> "$log" 2>&1
+  for kind in general single; do
+    [ -e "$ckpt/$task/$kind/spec.json" ] || continue
+    $run eval --task $task --filter $kind --ckpt "$ckpt/$task/$kind" --selection sampling direct $bs \
+      --videos 2 --out "$out/$task/$kind" >> "$log" 2>&1
+    case $task in safe_grab|safe_wipe)
+      sel="sampling direct"; [ $kind = single ] && sel=sampling
+      $run eval --task $task --filter $kind --ckpt "$ckpt/$task/$kind" --protocol constraint \
+        --selection $sel $bs --videos 0 --out "$out/$task/${kind}_probe" >> "$log" 2>&1 ;;
+    esac
+  done
+  echo "eval wall_s=$(( $(date +%s) - start ))" >> "$log"
+}
 pids=()
 for task in $tasks; do
-  ( mkdir -p "$out/$task"; log="$out/$task/eval_log.txt"; start=$(date +%s)
-    $run eval --task $task --filter nominal --out "$out/$task/nominal" >> "$log" 2>&1
-    [ -e "$ckpt/$task/general/spec.json" ] && $run eval --task $task --filter general \
-      --ckpt "$ckpt/$task/general" --selection sampling direct --out "$out/$task/general" >> "$log" 2>&1
-    [ -e "$ckpt/$task/single/spec.json" ] && $run eval --task $task --filter single \
-      --ckpt "$ckpt/$task/single" --selection sampling --out "$out/$task/single" >> "$log" 2>&1
-    case $task in safe_grab|safe_wipe)
-      [ -e "$ckpt/$task/general/spec.json" ] && $run eval --task $task --filter general \
-        --ckpt "$ckpt/$task/general" --protocol constraint --out "$out/$task/general_probe" >> "$log" 2>&1
-      [ -e "$ckpt/$task/single/spec.json" ] && $run eval --task $task --filter single \
-        --ckpt "$ckpt/$task/single" --protocol constraint --out "$out/$task/single_probe" >> "$log" 2>&1 ;;
-    esac
-    echo "eval wall_s=$(( $(date +%s) - start ))" >> "$log" ) &
-  pids+=($!)
+  if [ "${PARALLEL:-0}" = 1 ]; then evaluate $task & pids+=($!); else evaluate $task; fi
 done
-wait "${pids[@]}"
+[ ${#pids[@]} -gt 0 ] && wait "${pids[@]}"
 $run report "$out"/*/*/results.json --out "$out/report.md" > /dev/null 2>&1 || true

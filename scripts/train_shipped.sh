@@ -5,7 +5,7 @@
 # and then shared the GPU eight ways (BENCHMARKS.md, session 2). Output:
 #   OUT/<task>/<kind>/            the filter (params/, spec.json, config.json, vocabulary.json)
 #   OUT/<task>/<kind>/training/   history.jsonl, training_curves.png, run.json, train_log.txt
-# Usage: scripts/train_shipped.sh general|single OUT [SECONDS]
+# Usage: [TASKS="t1 t2"] [EXTRA="--grad-steps 1024 ..."] scripts/train_shipped.sh general|single OUT [SECONDS]
 # Runs `mjx-hj` (on a GPU host with carried wheels: MJXHJ=mjxhj after scripts/gpu_env.sh).
 set -u
 kind=$1; out=$2; budget=${3:-450}
@@ -24,7 +24,7 @@ pids=()
 for task in ${TASKS:-safe_grab safe_wipe stack_blocks_3 stack_blocks_4}; do
   ( dir="$scratch/$task/$kind"; rm -rf "$dir"; mkdir -p "$dir" "$out/$task/$kind/training"
     log="$out/$task/$kind/training/train_log.txt"; start=$(date +%s)
-    $run train --task $task --out "$dir" --quiet $common ${envs[$task]:-} > "$log" 2>&1
+    $run train --task $task --out "$dir" --quiet $common ${envs[$task]:-} ${EXTRA:-} > "$log" 2>&1
     echo "rc=$? wall_s=$(( $(date +%s) - start ))" >> "$log"
     cp -r "$dir/filter/." "$out/$task/$kind/"
     cp "$dir/history.jsonl" "$dir/run.json" "$out/$task/$kind/training/"

@@ -24,6 +24,8 @@ def test_the_safe_grab_general_filter_ships_and_all_fit_the_budget():
 
 @pytest.mark.parametrize("task,kind", SHIPPED)
 def test_shipped_filter_loads_and_matches_the_task(task, kind):
+    # (The shipped filters were saved on a GPU: loading them here is also the regression test
+    # for restoring onto this process's device, mjx_hj.trained.load.)
     path = CHECKPOINTS / task / kind
     trained = safety.load(str(path))
     env = make(task)
