@@ -32,17 +32,15 @@ import warnings
 
 _OLD = "tsqr = uu + alpha * (2 * uv + alpha * vv)"
 _NEW = "tsqr = jp.maximum(uu + alpha * (2 * uv + alpha * vv), 0.0)  # mjx_hj: rounding made it < 0"
-_applied = False
 
 
 def apply() -> bool:
     """Patch ``_LSPoint.create`` once; True when the fix is in place."""
-    global _applied
-    if _applied:
-        return True
     from mujoco.mjx._src import solver
 
     point = solver._LSPoint
+    if getattr(point.create.__func__, "mjx_hj_patched", False):
+        return True
     func = inspect.unwrap(point.__dict__["create"].__func__)
     src = textwrap.dedent(inspect.getsource(func))
     if src.count(_OLD) != 1:
@@ -56,5 +54,4 @@ def apply() -> bool:
     patched = namespace["create"]  # the decorated classmethod
     patched.__func__.mjx_hj_patched = True
     point.create = patched
-    _applied = True
     return True

@@ -2,9 +2,9 @@
 target on either Stack Blocks task: it grasps the nearest non-base block, which reset makes
 sure is never the target. The first grasp comes at ~50 control steps, so 90 steps cover it;
 a full Stack Blocks-4 episode of 50 scenes would cost CI ~10 minutes more on 2 cores.
-Over full episodes (``mjx-hj eval --filter nominal``, RESULTS.md) OC is 2/48 (Stack Blocks-3)
-and 1/41 (Stack Blocks-4): in those scenes nothing was grasped by step 90 and the late first
-grasp (steps 96-103) took the target; this test does not cover that (open in issue 2)."""
+Over full episodes (``mjx-hj eval --filter nominal``, RESULTS.md) OC is 0/50 on both since the
+MJX solver fix (envs/mjx_solver_fix.py; before it, blocks launched on the first step gave late
+first grasps of the target: 2/48 and 1/41); this test covers the first 90 steps only."""
 
 import mjx_hj  # noqa: F401
 
