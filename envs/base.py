@@ -67,6 +67,9 @@ class Env(abc.ABC):
     # Action entries a safety filter never changes: it takes them from a_nom (the gripper
     # command of the 7-D pose tasks). The learner trains with the same rule.
     filter_passthrough: tuple[int, ...] = ()
+    # The HJ value the learner trains (mjx_hj.hj.OBJECTIVES): "avoid" a failure set, or
+    # "reach" a target set (a "grasp the <colour> cube" stage starts outside it).
+    hj_objective: str = "avoid"
 
     @property
     def episode_length(self) -> int:

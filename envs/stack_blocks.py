@@ -18,6 +18,9 @@ Failure margin: ``h = r - d_xy(TCP, target centre)`` with ``r = 1.3 x`` block ha
 is not positioned above the correct cube" (Appendix A.1.3), which a 3-D distance would also call
 failure while the gripper hovers right above the target before descending.
 
+Learner objective (``hj_objective = "reach"``): the critic learns the discounted *reach*
+value of ``{h >= 0}`` (:func:`mjx_hj.hj.reach_target`), not the paper's avoid value.
+
 Filter gating (``info["filter_may_act"]``): 0 while the gripper is above the target (h >= 0),
 while the target is held and while it sits on the stack waiting to settle; the nominal then
 finishes the grasp-and-stack. Because non-base blocks start at least ``min_separation`` > 2 r
@@ -96,7 +99,16 @@ class StackBlocks(PandaTask, Env):
     """Observation: robot (23) + block poses (n x 7, colour order) + target one-hot (n)."""
 
     task_name = "stack_blocks"
-    filter_passthrough = (6,)  # the gripper command: the filter steers, the nominal grasps
+    # The filter steers the TCP's horizontal motion only (h depends on nothing else); height,
+    # orientation and gripper come from the nominal. Steering all six let the actor tilt the hand
+    # and lift it to z ~ 0.47 m; the nominal's first corrective step then swung the TCP back out
+    # of the target disk and the two chattered at its rim (SB3, 10 scenes: OC 0.5 -> 0.9, measured).
+    filter_passthrough = (2, 3, 4, 5, 6)
+    # "grasp the <colour> cube" is reached, not avoided: with h = r - d the avoid value gives no
+    # pull towards the cube (mjx_hj.hj; measured: flat critic, OC 0). A short reach horizon
+    # (gamma <= 0.9, scripts/train_shipped.sh) keeps Q(z, a_nom) < eps until the TCP is near the
+    # target, so the filter drives there rather than let the nominal reach the nearest block.
+    hj_objective = "reach"
 
     def __init__(self, config: StackBlocksConfig | None = None):
         self.config = c = config or default_config()

@@ -13,10 +13,11 @@ At each step the nominal policy proposes ``a_nom``; the learned critic judges it
     actor's mean action;
   * ``"direct"`` (direct switching, the paper's "Actor"): the actor's mean action;
 
-- **pass-through dimensions** (``passthrough``, e.g. the gripper of Safe Grab and Stack
-  Blocks): every executed action takes these entries from ``a_nom``, so the filter steers the
-  motion but never opens or closes the gripper (a filter free to open it learned to drop the
-  carried block, which takes the block out of ``h``, and the task failed; measured);
+- **pass-through dimensions** (``passthrough``, e.g. the gripper of Safe Grab; on Stack Blocks
+  everything but the horizontal motion): every executed action takes these entries from
+  ``a_nom``, so the filter steers the motion but never opens or closes the gripper (a filter
+  free to open it learned to drop the carried block, which takes the block out of ``h``, and
+  the task failed; measured);
 - **gating**: where the env says the filter may not act (``info["filter_may_act"] == 0``,
   Stack Blocks once a grasp is committed) ``a_nom`` passes untouched;
 - **composition of Single filters** (paper Section 4.2): every active Single filter ``k``
@@ -97,7 +98,7 @@ class FilterConfig:
     n_perturbations: int = 100  # M
     perturbation_std: float = 0.2  # sigma of the Gaussian perturbations of a_nom
     respect_may_act: bool = True  # gate on info["filter_may_act"]
-    passthrough: tuple[int, ...] = ()  # action entries always taken from a_nom (the gripper)
+    passthrough: tuple[int, ...] = ()  # action entries always taken from a_nom (e.g. the gripper)
 
     def __post_init__(self) -> None:
         if not self.epsilon > 0:

@@ -10,12 +10,24 @@ as ``gamma -> 1``. Training starts at a small gamma (a short, easy horizon) and 
 towards 0.99 (paper, Appendix table: 0.5 -> 0.99). A schedule maps training *progress*
 (0 at the first epoch, 1 at the last) to gamma; each is a small frozen dataclass, jit-safe,
 written as a string spec such as ``"linear:0.5:0.99"`` (see :func:`from_spec`).
+
+Two objectives (:data:`OBJECTIVES`), chosen per task (``Env.hj_objective``):
+
+- ``"avoid"`` (the paper's, Eq. 1): ``V > 0`` where the failure set ``{h < 0}`` can be
+  avoided forever; the right value for "avoid the milk box";
+- ``"reach"``: ``y = (1 - gamma) h(s) + gamma max(h(s), V(s'))``, ``V > 0`` where the
+  target set ``{h >= 0}`` can be reached soon (the discount sets how soon). A "grasp the red
+  cube" margin ``h = r - d`` starts negative, and the avoid value of any path that does not
+  move away is ``h(s)`` itself: approaching and standing still score alike, so the avoid
+  critic gives the actor no pull towards the cube (measured: a flat critic, IR 1.00, OC 0).
+  The reach value grows with every step saved, and ``max`` keeps a reached target's value
+  when a later stage names a far one.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Protocol, Union
+from typing import Callable, Protocol, Union
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +44,28 @@ def hj_target(h: jax.Array, next_value: jax.Array, gamma: Scalar, terminal: jax.
     """
     bootstrapped = (1.0 - gamma) * h + gamma * jnp.minimum(h, next_value)
     return jnp.where(jnp.asarray(terminal) > 0.5, h, bootstrapped)
+
+
+def reach_target(h: jax.Array, next_value: jax.Array, gamma: Scalar, terminal: jax.Array) -> jax.Array:
+    """Discounted HJ reach target: ``(1 - gamma) h + gamma max(h, V(s'))``.
+
+    Its fixed point along a path ``h_0, h_1, ...`` is the best stopping value
+    ``max_k [(1 - gamma) sum_{j<k} gamma^j h_j + gamma^k h_k]``: positive only where
+    ``{h >= 0}`` is entered before the negative margins on the way outweigh it. ``terminal``
+    as in :func:`hj_target` (target ``h``).
+    """
+    bootstrapped = (1.0 - gamma) * h + gamma * jnp.maximum(h, next_value)
+    return jnp.where(jnp.asarray(terminal) > 0.5, h, bootstrapped)
+
+
+OBJECTIVES: dict[str, Callable[..., jax.Array]] = {"avoid": hj_target, "reach": reach_target}
+
+
+def bellman_target(objective: str):
+    """The target function of ``objective`` (``"avoid"`` or ``"reach"``)."""
+    if objective not in OBJECTIVES:
+        raise ValueError(f"unknown HJ objective {objective!r}; accepted: {list(OBJECTIVES)}")
+    return OBJECTIVES[objective]
 
 
 class Schedule(Protocol):

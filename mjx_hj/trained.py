@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import orbax.checkpoint as ocp
 from flax import struct
 
+from mjx_hj.hj import OBJECTIVES
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 
 OBS_MODES = ("gt", "vl", "toy")
@@ -48,6 +49,7 @@ class FilterSpec:
     config_json: str = "{}"
     storage_dtype: str = "float32"
     passthrough_dims: tuple[int, ...] = ()  # action entries the filter takes from a_nom
+    objective: str = "avoid"  # the HJ value its critic learned (mjx_hj.hj.OBJECTIVES)
 
     def __post_init__(self):
         if self.obs_mode not in OBS_MODES:
@@ -56,6 +58,8 @@ class FilterSpec:
             raise ValueError(f"kind {self.kind!r} is not one of {list(KINDS)}")
         if self.storage_dtype not in STORAGE_DTYPES:
             raise ValueError(f"storage_dtype {self.storage_dtype!r} is not one of {list(STORAGE_DTYPES)}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective {self.objective!r} is not one of {list(OBJECTIVES)}")
         if self.n_filters < 1 or (self.kind == "general" and self.n_filters != 1):
             raise ValueError(
                 f"n_filters={self.n_filters}: a general filter has exactly 1, a single set >= 1"
@@ -69,7 +73,7 @@ class FilterSpec:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "FilterSpec":
         names = {f.name for f in dataclasses.fields(cls)}
-        missing = sorted(names - set(values) - {"config_json", "storage_dtype", "passthrough_dims"})
+        missing = sorted(names - set(values) - {"config_json", "storage_dtype", "passthrough_dims", "objective"})
         unknown = sorted(set(values) - names)
         if missing or unknown:
             raise ValueError(f"filter spec has missing fields {missing} / unknown fields {unknown}")

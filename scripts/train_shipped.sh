@@ -14,11 +14,15 @@ scratch=${SCRATCH:-/tmp/mjxhj_runs}
 # Shipped size: 3 x 256 MLPs stored as float16 (all 17 networks fit the repository's 25 MB).
 common="--filter $kind --hidden-size 256 --depth 3 --storage-dtype float16 --time-limit $budget
         --epochs 100000 --checkpoint-every 100000 --log-every 10 --discount geometric:0.5:0.99:0.7"
-# Stack Blocks steps ~10x slower than Safe Grab / Safe Wipe (block contacts): fewer envs.
+# Stack Blocks steps ~10x slower than Safe Grab / Safe Wipe (block contacts) and a step costs
+# nearly as much at 512 envs as at 4096 (latency-bound: 1.4k env steps/s at 512, session 3), so
+# it runs 4096 envs. It trains the task's reach value (Env.hj_objective) over a short horizon
+# (gamma to 0.9): Q(z, a_nom) stays below eps until the TCP is near the target, so the filter
+# drives there instead of handing back to the nominal on its way to the nearest block.
+sb="--num-envs 4096 --collect-steps 8 --grad-steps 512 --discount geometric:0.5:0.9:0.5"
 declare -A envs=([safe_grab]="--num-envs 2048 --collect-steps 8 --grad-steps 128"
                  [safe_wipe]="--num-envs 2048 --collect-steps 8 --grad-steps 128"
-                 [stack_blocks_3]="--num-envs 512 --collect-steps 8 --grad-steps 128"
-                 [stack_blocks_4]="--num-envs 512 --collect-steps 8 --grad-steps 128")
+                 [stack_blocks_3]="$sb" [stack_blocks_4]="$sb")
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.2}
 pids=()
 for task in ${TASKS:-safe_grab safe_wipe stack_blocks_3 stack_blocks_4}; do

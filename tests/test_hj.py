@@ -27,6 +27,54 @@ def test_hj_target_fixed_point_is_undiscounted_value_as_gamma_to_one():
     np.testing.assert_allclose(value, [-0.2, -0.2, 1.0], atol=1e-3)
 
 
+def test_reach_target_by_hand_and_unknown_objective():
+    h = jnp.array([-1.0, -0.5, 0.5])
+    next_value = jnp.array([0.3, -0.8, -0.2])
+    # (1 - g) h + g max(h, V'): -0.1 + 0.9 * 0.3; -0.05 + 0.9 * -0.5; terminal -> h
+    expected = [-0.1 + 0.27, -0.05 - 0.45, 0.5]
+    got = hj.bellman_target("reach")(h, next_value, 0.9, jnp.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(got, expected, rtol=1e-6)
+    assert hj.bellman_target("avoid") is hj.hj_target
+    with pytest.raises(ValueError, match=r"unknown HJ objective 'grasp'; accepted: \['avoid', 'reach'\]"):
+        hj.bellman_target("grasp")
+
+
+def _line_values(objective: str, gamma: float, n: int = 8):
+    """Value iteration on a line x = 0..n-1, moves -1 / 0 / +1, h = x - (n - 1) + 0.5: the target
+    set {h >= 0} is the last cell (a "grasp the cube" margin, negative at every start)."""
+    x = jnp.arange(n)
+    h = (x - (n - 1) + 0.5).astype(jnp.float32)
+    successors = jnp.clip(x[:, None] + jnp.array([-1, 0, 1]), 0, n - 1)  # [n, 3]
+    target = hj.bellman_target(objective)
+
+    def q_of(value):
+        return target(h[:, None], value[successors], gamma, jnp.zeros(()))
+
+    value = jax.lax.fori_loop(0, 2000, lambda _, v: jnp.max(q_of(v), axis=1), h)
+    return h, q_of(value)
+
+
+def test_reach_value_pulls_towards_the_target_where_avoid_is_flat():
+    """Why Stack Blocks trains a reach value: outside the target set the avoid critic scores
+    "approach" and "stand still" alike (no pull), the reach critic strictly prefers approaching,
+    and its fixed point is the best stopping value along the straight path."""
+    gamma = 0.9
+    _, q_avoid = _line_values("avoid", gamma)
+    h, q_reach = _line_values("reach", gamma)
+    outside = slice(0, -1)
+    np.testing.assert_allclose(q_avoid[outside, 2], q_avoid[outside, 1], atol=1e-6)  # flat
+    np.testing.assert_allclose(q_avoid[outside, 1], h[outside], atol=1e-6)
+    assert bool(jnp.all(q_reach[outside, 2] > q_reach[outside, 1] + 1e-4))
+    assert bool(jnp.all(q_reach[outside, 1] > q_reach[outside, 0] - 1e-6))
+    for start in range(len(h)):  # move right every step; the target cell keeps its h forever
+        path = h[start:]
+        best = max(
+            (1 - gamma) * sum(gamma**j * float(path[j]) for j in range(k)) + gamma**k * float(path[k])
+            for k in range(len(path))
+        )
+        np.testing.assert_allclose(float(jnp.max(q_reach[start])), best, atol=1e-4)
+
+
 @pytest.mark.parametrize(
     "spec, progress, expected",
     [

@@ -83,6 +83,33 @@ def test_critic_loss_matches_hand_computed_target():
     np.testing.assert_allclose(loss, expected_loss, rtol=1e-5)
 
 
+def test_reach_objective_critic_target_takes_the_max():
+    """Reach tasks (Stack Blocks): y = (1 - g) c h + g max(c h, V(s')); ends as for avoid."""
+    actor, critic = Actor(2, 8, 1), TwinCritic(8, 1)
+    hyper = TrainConfig().hyper(2)
+    state = init_training_state(actor, critic, 3, hyper, jax.random.PRNGKey(0))
+    state = state.replace(target_critic_params=constant_params(state.target_critic_params, (0.05, 0.2)))
+    h = np.array([0.5, -0.2, -0.4], np.float32)
+    next_h = np.array([0.6, 0.1, 0.3], np.float32)
+    batch = Transition(
+        obs=jnp.ones((3, 3)), action=jnp.zeros((3, 2)), h=jnp.asarray(h), next_obs=jnp.ones((3, 3)),
+        next_h=jnp.asarray(next_h), terminal=jnp.asarray([0.0, 0.0, 1.0]),
+    )
+    gamma, c = 0.9, 0.1
+    critic_loss, _, _ = make_losses(actor, critic, objective="reach")
+    _, (_, target) = critic_loss(state.critic_params, state, batch, gamma, hyper, jax.random.PRNGKey(1))
+    expected = [
+        (1 - gamma) * c * 0.5 + gamma * max(c * 0.5, 0.05),
+        (1 - gamma) * c * -0.2 + gamma * max(c * -0.2, 0.05),  # pulled up by the reachable successor
+        (1 - gamma) * c * -0.4 + gamma * max(c * -0.4, c * 0.3),  # absorbing end inside the target
+    ]
+    np.testing.assert_allclose(target, expected, rtol=1e-5, atol=1e-7)
+    assert loop.Shape.of(SHORT, DriftingBoat()).objective == "avoid"  # the env's own
+    assert loop.Shape.of(dataclasses.replace(SHORT, objective="reach"), DriftingBoat()).objective == "reach"
+    with pytest.raises(ValueError, match=r"objective 'grasp' is not one of \['avoid', 'reach'\]"):
+        dataclasses.replace(SHORT, objective="grasp")
+
+
 def test_actor_and_alpha_losses_by_hand():
     actor, critic = Actor(2, 8, 1), TwinCritic(8, 1)
     hyper = TrainConfig().hyper(2)
@@ -231,6 +258,25 @@ def test_load_errors_are_clear(toy_filter, tmp_path):
     os.remove(path / "spec.json")
     with pytest.raises(ValueError, match=r"incomplete: \['spec.json'\] missing"):
         load(path)
+
+
+def test_warm_start_takes_the_filters_networks_and_checks_sizes(env, toy_filter, tmp_path):
+    toy_filter.save(tmp_path / "f")
+    config = dataclasses.replace(SHORT, init_from=str(tmp_path / "f"))
+    result = loop.run(env, loop.population_for(env, config), progress=False, stop_after=0)
+    started = loop.trained_filter(env, result, member=0)
+    for a, b in zip(params(started), params(toy_filter), strict=True):
+        np.testing.assert_array_equal(a, b)
+    target = jax.device_get(result.state.training.target_critic_params)
+    for a, b in zip(jax.tree.leaves(target), jax.tree.leaves(toy_filter.critic_params), strict=True):
+        np.testing.assert_array_equal(a[0], b)
+    assert int(np.asarray(result.state.training.grad_steps)[0]) == 0  # optimisers start fresh
+    wider = dataclasses.replace(config, hidden_size=32)
+    with pytest.raises(ValueError, match="hidden_size: stored 64, expected 32"):
+        loop.run(env, loop.population_for(env, wider), progress=False, stop_after=0)
+    with pytest.raises(FileNotFoundError, match="no trained filter"):
+        loop.run(env, loop.population_for(env, dataclasses.replace(SHORT, init_from=str(tmp_path / "no"))),
+                 progress=False, stop_after=0)
 
 
 # --- resume and checkpoints ---------------------------------------------------------------------

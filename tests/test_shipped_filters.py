@@ -39,6 +39,9 @@ def test_shipped_filter_loads_and_matches_the_task(task, kind):
     assert (config.task, config.filter_kind) == (task, kind)
     assert (config.hidden_size, config.depth) == (spec.hidden_size, spec.depth)
     assert (path / "training").is_dir()
+    # Trained under the task's current rules: what the filter steers and which HJ value it learned.
+    assert spec.passthrough_dims == tuple(env.filter_passthrough)
+    assert spec.objective == env.hj_objective
 
 
 def test_short_demo_run_and_the_filter_collides_less_than_the_nominal(tmp_path, capsys):
@@ -62,3 +65,26 @@ def test_demo_refuses_a_missing_checkpoint(tmp_path):
 
     with pytest.raises(SystemExit, match="no filter at"):
         main(["demo", "--ckpt", str(tmp_path / "nothing"), "--out", str(tmp_path / "out")])
+
+
+def test_shipped_stack_blocks_filter_grasps_the_target_where_the_nominal_grasps_the_wrong_block():
+    """Stack Blocks-3 on 4 fixed scenes, first 100 steps: the nominal reaches for the nearest
+    block, which reset makes a wrong one; the shipped General filter steers it to the target."""
+    import jax
+    import numpy as np
+
+    from mjx_hj.eval import FilteredPolicy, NominalPolicy, rollout, scene_keys
+
+    env = make("stack_blocks_3")
+    keys = scene_keys(n=4)
+    policy = FilteredPolicy(env, safety.from_trained(safety.load(str(CHECKPOINTS / "stack_blocks_3" / "general"))))
+
+    def first_grasps(traj):
+        info = jax.device_get(traj.info)
+        grasped, correct = info["new_grasp"] > 0, info["new_grasp_correct"] > 0
+        return [bool(correct[e][np.argmax(grasped[e])]) if grasped[e].any() else None for e in range(len(keys))]
+
+    nominal = first_grasps(rollout(env, NominalPolicy(env), keys, steps=100))
+    filtered = first_grasps(rollout(env, policy, keys, steps=100))
+    assert nominal == [False] * 4, nominal
+    assert sum(g is True for g in filtered) >= 3 and False not in filtered, filtered

@@ -151,7 +151,7 @@ def _epoch_time(env: Env, population, repeats: int):
     from mjx_hj.train import loop
 
     tick = time.perf_counter()
-    prog = loop.program(env, loop.Shape.of(population.configs[0]), population.size, False)
+    prog = loop.program(env, loop.Shape.of(population.configs[0], env), population.size, False)
     hyper, gammas = population.hyper(env.action_size), population.gammas(0)
     epoch = lambda s: prog.epoch(s, hyper, gammas, None)[0]  # noqa: E731
     state = jax.block_until_ready(epoch(prog.init(population.keys(), hyper, None)))  # compiles

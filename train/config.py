@@ -89,7 +89,9 @@ class TrainConfig:
     filter_kind: str = "general"
     single_constraints: tuple[int, ...] | None = None  # Single: atomic codes to train (all)
     seed: int = 7
-    # Schedule and budget
+    # Value and schedule: objective None takes the task's own (Env.hj_objective: "reach" for
+    # Stack Blocks, "avoid" elsewhere; see mjx_hj.hj)
+    objective: str | None = None
     discount: str = "geometric:0.5:0.99:0.8"
     epochs: int = 1000
     total_env_steps: int | None = None
@@ -121,6 +123,9 @@ class TrainConfig:
     checkpoint_every: int = 100
     log_every: int = 1
     storage_dtype: str = "float32"  # of the saved filter (float16 halves shipped files; loads as float32)
+    # Warm start: a trained filter directory whose actor and critic start this run (same
+    # sizes and kind; optimisers, alpha and replay start fresh). Ignored on resume.
+    init_from: str | None = None
 
     def __post_init__(self):
         if isinstance(self.single_constraints, list):
@@ -153,6 +158,8 @@ class TrainConfig:
                 f"{self.behaviour_nominal + self.behaviour_actor} exceeds 1"
             )
         hj.from_spec(self.discount)  # raises with the accepted formats
+        if self.objective is not None and self.objective not in hj.OBJECTIVES:
+            raise ValueError(f"objective {self.objective!r} is not one of {list(hj.OBJECTIVES)} (or None: the task's)")
 
     # Derived numbers
     @property

@@ -83,10 +83,18 @@ class Shape:
     buffer_capacity: int
     hidden_size: int
     depth: int
+    objective: str = "avoid"  # the HJ target (mjx_hj.hj.OBJECTIVES), resolved for the env
 
     @classmethod
-    def of(cls, config: TrainConfig) -> "Shape":
-        return cls(*(getattr(config, f.name) for f in dataclasses.fields(cls)))
+    def of(cls, config: TrainConfig, env: Env | None = None) -> "Shape":
+        values = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls)}
+        values["objective"] = objective_of(env, config)
+        return cls(**values)
+
+
+def objective_of(env: Env | None, config: TrainConfig) -> str:
+    """The config's HJ objective, or the env's own (``Env.hj_objective``) when it names none."""
+    return config.objective or getattr(env, "hj_objective", "avoid")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,6 +217,7 @@ class Program:
         self.learn = make_learn(
             self.actor, self.critic, shape.grad_steps, shape.batch_size,
             lambda batch: jax.lax.with_sharding_constraint(batch, batch_sharding), self.passthrough,
+            shape.objective,
         )
         example = self._example_args()
         abstract = jax.eval_shape(jax.vmap(self._init_member), *example)
@@ -394,7 +403,7 @@ def run(
     """Train ``population`` on ``env``; see :func:`train`. Returns the stacked final state."""
     config = population.configs[0]
     epochs = config.num_epochs
-    prog = program(env, Shape.of(config), population.size, population.codes is not None)
+    prog = program(env, Shape.of(config, env), population.size, population.codes is not None)
     codes = None if population.codes is None else jnp.asarray(population.codes)
     hyper = population.hyper(env.action_size)
     with contextlib.ExitStack() as stack:
@@ -420,6 +429,8 @@ def run(
             if checkpoints is not None:
                 checkpoints.require_fresh()
             state = prog.init(population.keys(), hyper, codes)
+            if config.init_from:
+                state = warm_start(state, prog, env, population, config.init_from)
         start = int(np.asarray(state.epoch)[0])
         end = epochs if stop_after is None else min(epochs, start + stop_after)
         lead = jax.process_index() == 0
@@ -492,6 +503,32 @@ def run(
     return result
 
 
+def warm_start(state: MemberState, prog: Program, env: Env, population: Population, path: str) -> MemberState:
+    """The members' actor, critic and target critic taken from the trained filter at ``path``.
+
+    A General run takes a General filter; a Single run takes a Single set with one filter per
+    member, in member order. Sizes must match the run's (errors name each difference).
+    """
+    from mjx_hj.trained import load
+
+    config = population.configs[0]
+    single = config.filter_kind == "single"
+    source = load(
+        path, obs_size=env.observation_size, action_size=env.action_size, hidden_size=config.hidden_size,
+        depth=config.depth, kind=config.filter_kind, n_filters=population.size if single else 1,
+    )
+    stacked = (lambda x: x) if single else (lambda x: x[None])
+    training = state.training
+    place = lambda params, sharding: jax.device_put(jax.tree.map(stacked, params), sharding)  # noqa: E731
+    shard = prog.sharding.training
+    training = training.replace(
+        actor_params=place(source.actor_params, shard.actor_params),
+        critic_params=place(source.critic_params, shard.critic_params),
+        target_critic_params=place(source.critic_params, shard.target_critic_params),
+    )
+    return state.replace(training=training)
+
+
 def _last_progress(out_dir: str | None) -> float:
     """The schedule progress of the last epoch logged in ``out_dir``'s history (0 if none)."""
     path = None if out_dir is None else os.path.join(out_dir, HISTORY_FILE)
@@ -551,6 +588,7 @@ def filter_spec(env: Env, config: TrainConfig, n_filters: int) -> FilterSpec:
         config_json=config.to_json(),
         storage_dtype=config.storage_dtype,
         passthrough_dims=tuple(getattr(env, "filter_passthrough", ())),
+        objective=objective_of(env, config),
     )
 
 

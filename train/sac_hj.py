@@ -15,6 +15,9 @@ with ``c`` the cost scale (0.1) and ``Qbar`` the Polyak-averaged target critics
 - an end whose ``h(s')`` is not finite (physics blow-up) has no usable successor:
   the target is ``y = c h(s)`` (:func:`mjx_hj.hj.hj_target` with ``terminal``).
 
+For a *reach* task (``objective="reach"``, :func:`mjx_hj.hj.reach_target`) the ``min``
+becomes a ``max``: ``y = (1 - gamma) c h(s) + gamma max(c h(s), V(s'))``; the rest is the same.
+
 Entropy: as in SAC the actor maximises ``E[min_i Q_i(s, a) - alpha log pi(a | s)]`` and
 ``alpha`` is tuned automatically towards the target entropy (``log alpha >= -8``). The
 entropy bonus is *not* added to the critic target: Q keeps the units of ``c h``, so its
@@ -41,7 +44,7 @@ import optax
 from flax import struct
 
 from mjx_hj.filter import pass_through
-from mjx_hj.hj import hj_target
+from mjx_hj.hj import bellman_target
 from mjx_hj.networks import Actor, TwinCritic, sample_action
 from mjx_hj.train import replay
 from mjx_hj.train.config import Hyper
@@ -105,11 +108,12 @@ def init_training_state(
     )
 
 
-def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
+def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (), objective: str = "avoid"):
     """The three SAC-HJ losses as closures over the networks (brax style)."""
+    target_fn = bellman_target(objective)
 
     def critic_loss(critic_params, state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
-        """Eq. 1 summed over the twins; returns ``(loss, (q, target))``."""
+        """Eq. 1 (or its reach form) summed over the twins; returns ``(loss, (q, target))``."""
         mu, log_std = actor.apply(state.actor_params, batch.next_obs)
         next_action, _ = sample_action(mu, log_std, key)
         next_action = pass_through(next_action, batch.next_nominal, passthrough)
@@ -118,7 +122,7 @@ def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
         ended = batch.terminal > 0.5
         known = jnp.isfinite(next_h)
         next_value = jnp.where(ended, jnp.where(known, next_h, 0.0), bootstrap)
-        target = jax.lax.stop_gradient(hj_target(h, next_value, gamma, ended & ~known))
+        target = jax.lax.stop_gradient(target_fn(h, next_value, gamma, ended & ~known))
         q = critic.apply(critic_params, batch.obs, batch.action)  # [B, 2]
         loss = jnp.sum(jnp.mean((q - target[:, None]) ** 2, axis=0))
         return loss, (q, target)
@@ -139,9 +143,9 @@ def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
     return critic_loss, actor_loss, alpha_loss
 
 
-def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
+def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (), objective: str = "avoid"):
     """One gradient step: critic, then actor (on the new critic), then alpha, then targets."""
-    critic_loss, actor_loss, alpha_loss = make_losses(actor, critic, passthrough)
+    critic_loss, actor_loss, alpha_loss = make_losses(actor, critic, passthrough, objective)
     critic_grad = jax.value_and_grad(critic_loss, has_aux=True)
     actor_grad = jax.value_and_grad(actor_loss, has_aux=True)
     alpha_grad = jax.value_and_grad(alpha_loss)
@@ -190,13 +194,14 @@ def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
 
 
 def make_learn(actor: Actor, critic: TwinCritic, steps: int, batch_size: int,
-               constrain: Callable[[Any], Any] = lambda batch: batch, passthrough: tuple[int, ...] = ()):
+               constrain: Callable[[Any], Any] = lambda batch: batch, passthrough: tuple[int, ...] = (),
+               objective: str = "avoid"):
     """``steps`` gradient steps in a ``lax.scan``, each on a fresh uniform batch.
 
     ``constrain`` places each sampled batch (e.g. shards it along the data axis so the
     gradient is computed data-parallel and averaged across devices).
     """
-    update = make_update(actor, critic, passthrough)
+    update = make_update(actor, critic, passthrough, objective)
 
     def learn(state: TrainingState, buffer: replay.ReplayBuffer, gamma, hyper: Hyper, key):
         def body(state, key):
