@@ -61,7 +61,7 @@ def reach_target(h: jax.Array, next_value: jax.Array, gamma: Scalar, terminal: j
 OBJECTIVES: dict[str, Callable[..., jax.Array]] = {"avoid": hj_target, "reach": reach_target}
 
 
-def bellman_target(objective: str):
+def bellman_target(objective: str) -> Callable[..., jax.Array]:
     """The target function of ``objective`` (``"avoid"`` or ``"reach"``)."""
     if objective not in OBJECTIVES:
         raise ValueError(f"unknown HJ objective {objective!r}; accepted: {list(OBJECTIVES)}")

@@ -506,8 +506,8 @@ def run(
 def warm_start(state: MemberState, prog: Program, env: Env, population: Population, path: str) -> MemberState:
     """The members' actor, critic and target critic taken from the trained filter at ``path``.
 
-    A General run takes a General filter; a Single run takes a Single set with one filter per
-    member, in member order. Sizes must match the run's (errors name each difference).
+    A General run (or sweep) takes a General filter for every member; a Single run takes a Single
+    set with one filter per member, in member order. Sizes must match the run's (errors name each difference).
     """
     from mjx_hj.trained import load
 
@@ -517,7 +517,8 @@ def warm_start(state: MemberState, prog: Program, env: Env, population: Populati
         path, obs_size=env.observation_size, action_size=env.action_size, hidden_size=config.hidden_size,
         depth=config.depth, kind=config.filter_kind, n_filters=population.size if single else 1,
     )
-    stacked = (lambda x: x) if single else (lambda x: x[None])
+    size = population.size  # a General filter starts every member (e.g. of a sweep)
+    stacked = (lambda x: x) if single else (lambda x: jnp.broadcast_to(x, (size,) + x.shape))
     training = state.training
     place = lambda params, sharding: jax.device_put(jax.tree.map(stacked, params), sharding)  # noqa: E731
     shard = prog.sharding.training
