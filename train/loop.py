@@ -83,18 +83,18 @@ class Shape:
     buffer_capacity: int
     hidden_size: int
     depth: int
-    objective: str = "avoid"  # the HJ target (mjx_hj.hj.OBJECTIVES), resolved for the env
+    objective: str  # the HJ target (mjx_hj.hj.OBJECTIVES), resolved for the env
 
     @classmethod
-    def of(cls, config: TrainConfig, env: Env | None = None) -> "Shape":
+    def of(cls, config: TrainConfig, env: Env) -> "Shape":
         values = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls)}
         values["objective"] = objective_of(env, config)
         return cls(**values)
 
 
-def objective_of(env: Env | None, config: TrainConfig) -> str:
+def objective_of(env: Env, config: TrainConfig) -> str:
     """The config's HJ objective, or the env's own (``Env.hj_objective``) when it names none."""
-    return config.objective or getattr(env, "hj_objective", "avoid")
+    return config.objective or env.hj_objective
 
 
 @dataclasses.dataclass(frozen=True)
