@@ -1,0 +1,83 @@
+"""Output locations checked before any long work, and left clean when a command fails.
+
+``check_output_dir`` refuses an empty path, a path that is a file, and a location this
+process cannot write, naming the option. ``output_dir`` creates the directory for a command
+and removes what it created (if still empty) when the command fails, so failing commands
+leave no empty directories behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+
+def check_output_dir(path: str | os.PathLike, option: str = "--out") -> Path:
+    """``path`` as a ``Path`` if a directory can be made or written there; raises otherwise."""
+    text = os.fspath(path)
+    if not text.strip():
+        raise ValueError(f"{option} is empty; give a directory to write into")
+    target = Path(text)
+    if target.exists() and not target.is_dir():
+        raise NotADirectoryError(f"{option} {text!r} is an existing file, not a directory")
+    probe = target
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise NotADirectoryError(f"{option} {text!r}: {str(probe)!r} is a file, so no directory can be made there")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise PermissionError(f"{option} {text!r}: {str(probe)!r} is not writable by this user")
+    return target
+
+
+def check_output_file(path: str | os.PathLike, option: str = "--out") -> Path:
+    """``path`` as a ``Path`` if a file can be written there (not a directory); raises otherwise."""
+    text = os.fspath(path)
+    if not text.strip():
+        raise ValueError(f"{option} is empty; give a file to write")
+    target = Path(text)
+    if target.is_dir():
+        raise IsADirectoryError(f"{option} {text!r} is a directory; give a file path")
+    if target.exists() and not os.access(target, os.W_OK):
+        raise PermissionError(f"{option} {text!r} is not writable by this user")
+    check_output_dir(target.parent if str(target.parent) else ".", option)
+    return target
+
+
+def _missing_ancestors(target: Path) -> list[Path]:
+    """``target`` and its parents that do not exist yet, deepest first."""
+    missing = []
+    probe = target.absolute()
+    while not probe.exists():
+        missing.append(probe)
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    return missing
+
+
+@contextlib.contextmanager
+def output_dir(path: str | os.PathLike, option: str = "--out") -> Iterator[Path]:
+    """Check and create ``path``; if the body raises, remove the directories made here that are still empty."""
+    target = check_output_dir(path, option)
+    created = _missing_ancestors(target)
+    target.mkdir(parents=True, exist_ok=True)
+    try:
+        yield target
+    except BaseException:
+        for directory in created:  # deepest first
+            remove_empty_tree(directory)
+        raise
+
+
+def remove_empty_tree(directory: Path) -> None:
+    """Remove ``directory`` and its subdirectories where they hold no files (files are kept)."""
+    if not directory.is_dir():
+        return
+    for root, _, _ in sorted(os.walk(directory), key=lambda entry: -len(entry[0])):
+        with contextlib.suppress(OSError):
+            os.rmdir(root)  # only succeeds while empty
