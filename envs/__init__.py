@@ -19,7 +19,15 @@ TASKS: dict[str, tuple[str, str]] = {
     "toy": ("mjx_hj.envs.toy", "DriftingBoat"),
     "drifting_boat": ("mjx_hj.envs.toy", "DriftingBoat"),  # the evaluator's name for the toy env
 }
+# Other names of a registered env -> its canonical name (one place for the toy env's two names).
+ALIASES: dict[str, str] = {"toy": "drifting_boat"}
 TASK_NAMES: tuple[str, ...] = tuple(n for n in TASKS if n not in ("toy", "drifting_boat"))
+
+
+def canonical_name(name: str) -> str:
+    """The registry's canonical name of ``name`` (``toy`` -> ``drifting_boat``); raises for unknown names."""
+    _lookup(name)
+    return ALIASES.get(name, name)
 
 
 def default_config(name: str) -> Any:
