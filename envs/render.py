@@ -6,9 +6,11 @@ copies the state that defines the pose of the scene (``qpos``, ``qvel``, ``act``
 and draws with a ``mujoco.Renderer`` cached per model and image size. The whole batch
 moves to the host in one transfer per field before the frames are drawn.
 
-The OpenGL backend is picked when ``mjx_hj`` is imported (``mjx_hj._gl``: EGL on an NVIDIA
-GPU host, OSMesa elsewhere; ``MUJOCO_GL`` overrides). Task scenes name their cameras
-``agentview`` (third person) and ``wristview`` (eye-in-hand, on the hand body).
+The OpenGL backend is picked when ``mjx_hj`` is imported (``mjx_hj._gl`` tries EGL, NVIDIA or
+Mesa's CPU device, then OSMesa; ``MUJOCO_GL`` overrides). :func:`require_renderer` draws one
+tiny frame to prove it works; call it before long work that ends in a video, so a host that
+cannot render fails in seconds with what to install, not after the work. Task scenes name their
+cameras ``agentview`` (third person) and ``wristview`` (eye-in-hand, on the hand body).
 
     renderer = StateRenderer()
     image = renderer.render(env.mj_model, state.data, "agentview", 96, 128)  # uint8 [96,128,3]
@@ -18,11 +20,15 @@ GPU host, OSMesa elsewhere; ``MUJOCO_GL`` overrides). Task scenes name their cam
 from __future__ import annotations
 
 import atexit
+import os
 import weakref
 from typing import Any, NoReturn
 
 import mujoco
 import numpy as np
+
+from mjx_hj import _gl
+from mjx_hj.errors import UserError, one_line
 
 AGENT_VIEW = "agentview"
 WRIST_VIEW = "wristview"
@@ -35,6 +41,73 @@ _RANK_FIELD = "qpos"
 # Panda scene took ~100-185 ms a frame with MuJoCo's default 4096, ~30-50 ms with 1024 (which
 # looks the same at <= 256 px) and ~5 ms with shadows off, at 128 and 224 px.
 SHADOW_SIZE = 1024
+
+
+class RendererUnavailableError(UserError):
+    """No OpenGL backend can draw a frame here; the message says what was tried and what to
+    install."""
+
+
+# One box filling the view of a camera above it: the frame is orange where the box is.
+_PROBE_XML = """
+<mujoco model="render_probe">
+  <visual><global offwidth="8" offheight="8"/></visual>
+  <worldbody>
+    <light pos="0 0 3" dir="0 0 -1"/>
+    <geom type="box" size="1 1 0.1" rgba="1 0.5 0.2 1"/>
+    <camera name="probe" pos="0 0 2" xyaxes="1 0 0 0 1 0"/>
+  </worldbody>
+</mujoco>
+"""
+PROBE_SIZE = 8
+_INSTALL_HINT = (
+    f"install the OpenGL libraries (Debian/Ubuntu: apt-get install {_gl.DEBIAN_PACKAGES['egl']} "
+    f"for EGL, or {_gl.DEBIAN_PACKAGES['osmesa']} for OSMesa) or set MUJOCO_GL to a backend "
+    "that works here"
+)
+_working_backend: str | None = None
+_renderer_failure: str | None = None
+
+
+def require_renderer() -> str:
+    """The OpenGL backend mujoco renders with here (``MUJOCO_GL``'s value, ``glfw`` if unset),
+    after drawing one 8x8 frame with it; cached for the process.
+
+    Raises :class:`RendererUnavailableError` (a ``UserError``: one line from ``mjx-hj``) naming
+    the backend, why it failed, what ``mjx_hj._gl`` tried at import and the packages to
+    install. It fails as fast as making a GL context does (well under a second), so call it
+    before work whose results end in a video.
+    """
+    global _working_backend, _renderer_failure
+    if _working_backend is not None:
+        return _working_backend
+    if _renderer_failure is not None:
+        raise RendererUnavailableError(_renderer_failure)
+    backend = os.environ.get("MUJOCO_GL", "").strip() or "glfw"
+    choice = _gl.current_choice()
+    if choice is not None and (choice.backend or "glfw") == backend:
+        setting = choice.describe()  # with what was tried at import, and why
+    else:
+        setting = f"MUJOCO_GL={backend}"
+    model = mujoco.MjModel.from_xml_string(_PROBE_XML)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    renderer = None
+    try:
+        renderer = mujoco.Renderer(model, height=PROBE_SIZE, width=PROBE_SIZE)
+        renderer.update_scene(data, camera="probe")
+        frame = renderer.render()
+        problem = None if frame.any() else "it drew an all-black frame"
+    except Exception as err:  # noqa: BLE001  any failure to draw means no renderer
+        problem = f"{type(err).__name__}: {one_line(err).rstrip('.')}"
+    finally:
+        if renderer is not None:
+            renderer.close()
+    if problem is not None:
+        _renderer_failure = f"mujoco cannot render with {setting}: {problem}; {_INSTALL_HINT}"
+        raise RendererUnavailableError(_renderer_failure)
+    _working_backend = backend
+    return backend
 
 
 def camera_names(model: mujoco.MjModel) -> list[str]:
@@ -138,6 +211,7 @@ class StateRenderer:
         if key not in self._renderers:
             if height <= 0 or width <= 0:
                 raise ValueError(f"image size must be positive, got height={height} width={width}")
+            require_renderer()  # once per process: a host that cannot render says why
             # The GL context reads the shadow-map size when it is made: cap it just for then.
             model_shadow_size = model.vis.quality.shadowsize
             if self.shadow_size is not None:

@@ -1,10 +1,11 @@
 """mjx-hj: language-conditioned Hamilton-Jacobi safety filters on MuJoCo MJX.
 
 Importing the package appends the CPU fusion-emitter flag to ``XLA_FLAGS`` (see
-``mjx_hj._xla``) before jax is imported anywhere below it.
+``mjx_hj._xla``) before jax is imported anywhere below it, and picks MuJoCo's headless OpenGL
+backend by trying EGL, then OSMesa (see ``mjx_hj._gl``) before mujoco is imported.
 """
 
-from mjx_hj._gl import choose_gl_backend as _choose_gl_backend
+from mjx_hj._gl import apply_at_import as _choose_gl_backend
 from mjx_hj._xla import apply_cpu_flags as _apply_cpu_flags
 
 _apply_cpu_flags()

@@ -1,4 +1,4 @@
-"""Rendering of MJX states, MP4 helpers, GL backend choice and ``mjx-hj bench env``.
+"""Rendering of MJX states, MP4 helpers and ``mjx-hj bench env`` (GL backend choice: test_gl.py).
 
 The scene is a small MJCF of its own (floor, a block, a hinged arm with a hand) carrying the
 two camera names every task scene has: ``agentview`` (fixed, third person) and
@@ -8,7 +8,6 @@ two camera names every task scene has: ``agentview`` (fixed, third person) and
 import mjx_hj  # noqa: F401  (XLA flags and MUJOCO_GL before jax/mujoco)
 
 import json
-import os
 
 import imageio.v2 as imageio
 import jax
@@ -19,7 +18,6 @@ import pytest
 from mujoco import mjx
 
 import mjx_hj.cli
-from mjx_hj import _gl
 from mjx_hj.envs import cli as envs_cli
 from mjx_hj.envs import render, video
 from mjx_hj.envs.base import State
@@ -94,26 +92,6 @@ class SubsteppedBoat(DriftingBoat):
     """The toy env claiming 3 physics substeps per control step (as MJX tasks have)."""
 
     physics_substeps = 3
-
-
-# ---- GL backend ----------------------------------------------------------------------------
-
-def test_gl_backend_prefers_egl_only_with_gpu_and_libegl():
-    assert _gl.pick_gl_backend(gpu_visible=True, egl_found=True) == "egl"
-    assert _gl.pick_gl_backend(gpu_visible=True, egl_found=False) == "osmesa"
-    assert _gl.pick_gl_backend(gpu_visible=False, egl_found=True) == "osmesa"
-    assert _gl.pick_gl_backend(False, False, pyopengl_platform="EGL") == "egl"
-
-
-def test_gl_backend_keeps_users_value_and_warns_after_mujoco_import():
-    environ = {"MUJOCO_GL": "glfw"}
-    assert _gl.choose_gl_backend(environ) == "glfw"
-    assert environ == {"MUJOCO_GL": "glfw"}
-    environ = {}
-    with pytest.warns(UserWarning, match="mujoco was imported before mjx_hj"):
-        assert _gl.choose_gl_backend(environ) is None  # mujoco is imported in this process
-    assert "MUJOCO_GL" not in environ
-    assert os.environ.get("MUJOCO_GL")  # importing mjx_hj set it (or the user did)
 
 
 # ---- rendering -----------------------------------------------------------------------------
