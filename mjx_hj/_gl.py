@@ -52,7 +52,9 @@ class Attempt:
     error: str | None = None
 
     def describe(self) -> str:
-        return f"{self.backend} ok" if self.error is None else f"{self.backend} failed ({self.error})"
+        if self.error is None:
+            return f"{self.backend} ok"
+        return f"{self.backend} failed ({self.error})"
 
 
 @dataclass(frozen=True)
@@ -84,7 +86,8 @@ def decide_gl_backend(mujoco_gl: str, pyopengl_platform: str, probe: Probe) -> G
         return GLChoice(mujoco_gl.strip(), "set in the environment")
     platform_choice = pyopengl_platform.lower().strip()
     if platform_choice in HEADLESS_BACKENDS:
-        return GLChoice(platform_choice, f"from PYOPENGL_PLATFORM={platform_choice} in the environment")
+        return GLChoice(platform_choice,
+                        f"from PYOPENGL_PLATFORM={platform_choice} in the environment")
     if platform_choice:  # mujoco.egl and mujoco.osmesa both refuse another PyOpenGL platform
         return GLChoice(None, f"PYOPENGL_PLATFORM={pyopengl_platform.strip()} in the environment "
                               "rules out egl and osmesa")
