@@ -106,15 +106,6 @@ class BraxEnv(brax_base.Env):
     def __init__(self, env: Env, reward_fn: RewardFn = safety_reward):
         self.env = env
         self.reward_fn = reward_fn
-        # Trace (no compile) one reset and step: a reward_fn that does not give one scalar per
-        # env fails here, not deep inside a training run.
-        first = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-        action = jax.ShapeDtypeStruct((env.action_size,), jnp.float32)
-        reward = jax.eval_shape(lambda s, a: reward_fn(s, env.step(s, a)), first, action)
-        if not isinstance(reward, jax.ShapeDtypeStruct) or reward.shape != ():
-            got = reward.shape if isinstance(reward, jax.ShapeDtypeStruct) else type(reward).__name__
-            raise ValueError(f"reward_fn must return one scalar per env (shape ()), got {got}")
-        self._scores_task = "task_score" in first.info
 
     # --- brax.envs.Env -------------------------------------------------------------------
 
@@ -137,7 +128,7 @@ class BraxEnv(brax_base.Env):
         return state.replace(
             pipeline_state=current,
             obs=current.obs,
-            reward=jnp.asarray(self.reward_fn(previous, current), jnp.float32),
+            reward=self._reward(previous, current),
             done=self._terminal(current),
             metrics={**state.metrics, **self._metrics(previous, current)},  # wrapper keys kept
             info=self._info(state.info, current),
@@ -171,6 +162,12 @@ class BraxEnv(brax_base.Env):
         """Our env's time limit: pass it as brax's ``episode_length``."""
         return self.env.episode_length
 
+    def _reward(self, previous: State, current: State) -> jax.Array:
+        reward = jnp.asarray(self.reward_fn(previous, current), jnp.float32)
+        if reward.shape != ():  # static: fails on the first trace, before any training
+            raise ValueError(f"reward_fn must return one scalar per env (shape ()), got shape {reward.shape}")
+        return reward
+
     @staticmethod
     def _terminal(state: State) -> jax.Array:
         """Our ``done`` without time-limit ends (brax's EpisodeWrapper ends those)."""
@@ -178,7 +175,7 @@ class BraxEnv(brax_base.Env):
 
     def _metrics(self, previous: State, current: State) -> dict[str, jax.Array]:
         metrics = dict(current.metrics, unsafe=unsafe(current))
-        if self._scores_task:
+        if "task_score" in current.info:  # the Panda tasks report one, the toy env does not
             metrics["task_score"] = task_score_gain(previous, current)
         return metrics
 
