@@ -1,4 +1,4 @@
-"""Run any mjx-hj env as a ``brax.envs.Env``, so brax's wrappers and training agents (PPO, SAC) run on it.
+"""Run any mjx-hj env as a ``brax.envs.Env``, so brax's wrappers and training agents (PPO: tested) run on it.
 
 ``BraxEnv(env)`` maps our ``State`` onto brax's ``State(pipeline_state, obs, reward, done,
 metrics, info)``; ``wrap_for_training`` is brax's training wrapper with the checks that keep
@@ -12,16 +12,28 @@ our time limit and brax's in step::
     env = BraxEnv(make("toy"))
     make_policy, params, metrics = ppo.train(
         environment=env, wrap_env_fn=wrap_for_training, episode_length=env.episode_length,
-        num_timesteps=100_000, num_envs=64, batch_size=64, num_minibatches=4, unroll_length=10,
+        num_timesteps=400_000, num_envs=64, batch_size=64, num_minibatches=4, unroll_length=10,
+        learning_rate=3e-3, discounting=0.97, entropy_cost=1e-3, normalize_observations=True,
+        num_evals=5, deterministic_eval=True, num_eval_envs=512,
         network_factory=functools.partial(ppo_networks.make_ppo_networks,
                                           policy_hidden_layer_sizes=(32, 32)))
-    metrics["eval/episode_unsafe"]  # steps per episode with h < 0, down as PPO learns
+    metrics["eval/episode_unsafe"]  # steps per episode with h < 0
+
+Measured with exactly this (2 shared CPU cores, about 2 minutes): ``eval/episode_unsafe`` went
+2.59 (untrained) -> 1.67 -> 1.63 -> 1.39 -> 1.41 over the 400k steps; for scale, the scripted
+nominal (which ignores the rocks) scores 4.7 and steering straight 3.0 (4000 resets), and only
+2% of start states are doomed (``DriftingBoat.true_safe``), so the floor is near 0: PPO learns,
+slowly, on this sparse reward (``num_resets_per_eval=4``, fresh start states: 1.90, 1.13, 1.27,
+1.44, no clearer).
 
 The mapping:
 
 - ``pipeline_state`` is our whole ``State`` (``data``, ``obs``, ``h``, ``done``, ``info``): brax's
   ``AutoResetWrapper`` swaps it for the episode's first state when an episode ends, so our
-  per-episode info (the toy env's ``failed`` latch, a task's score) restarts with it.
+  per-episode info (the toy env's ``failed`` latch, a task's score) restarts with it. That
+  wrapper restarts each of the ``num_envs`` slots from *its own* first state every time (brax's
+  design), so training sees only ``num_envs`` start states unless ``ppo.train`` redraws them
+  (``num_resets_per_eval``); our ``reset_where_done`` draws fresh keys instead.
 - ``obs`` is our ``obs``; ``info`` holds our env's ``info`` flags of the step, plus
   ``truncation`` and ``time_out`` (both our ``info["truncated"]``: brax's names for a time-limit
   end, read by PPO's GAE and by ``bootstrap_on_timeout``).

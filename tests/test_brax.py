@@ -86,7 +86,7 @@ def test_ppo_trains_on_the_toy_env(toy):
         num_minibatches=2,
         unroll_length=10,
         num_updates_per_batch=1,
-        num_evals=2,
+        num_evals=1,  # one training epoch, then one evaluation
         num_eval_envs=8,
         seed=1,
         network_factory=functools.partial(
