@@ -41,7 +41,7 @@ The mapping:
   :func:`safety_reward` is the step's gain in ``info["task_score"]`` (tasks that report one:
   the Panda tasks) minus 1 per step with ``h < 0`` (a non-finite ``h`` counts as ``h < 0``), so
   on the toy env (no score) an episode's return is minus its steps inside designated rocks
-  and PPO's progress shows directly as ``eval/episode_reward`` going up to 0.
+  and PPO's progress shows directly as ``eval/episode_reward`` rising toward 0.
 - ``metrics`` (summed over an episode by brax's wrappers, reported as ``eval/episode_<key>``):
   ``unsafe`` (1 per step with ``h < 0``) and ``task_score`` (the step's gain; the episode sum
   is the final score) when the task reports one, beside our env's own metrics.
