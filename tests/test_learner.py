@@ -104,8 +104,8 @@ def test_reach_objective_critic_target_takes_the_max():
         (1 - gamma) * c * -0.4 + gamma * max(c * -0.4, c * 0.3),  # absorbing end inside the target
     ]
     np.testing.assert_allclose(target, expected, rtol=1e-5, atol=1e-7)
-    assert loop.Shape.of(SHORT, DriftingBoat()).objective == "avoid"  # the env's own
-    assert loop.Shape.of(dataclasses.replace(SHORT, objective="reach"), DriftingBoat()).objective == "reach"
+    assert loop.ProgramShape.of(SHORT, DriftingBoat()).objective == "avoid"  # the env's own
+    assert loop.ProgramShape.of(dataclasses.replace(SHORT, objective="reach"), DriftingBoat()).objective == "reach"
     with pytest.raises(ValueError, match=r"objective 'grasp' is not one of \['avoid', 'reach'\]"):
         dataclasses.replace(SHORT, objective="grasp")
 

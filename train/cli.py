@@ -1,4 +1,4 @@
-"""``mjx-hj train``, ``mjx-hj sweep`` and ``mjx-hj bench learner``.
+"""``mjx-hj train``, ``mjx-hj sweep``, ``mjx-hj curves`` and ``mjx-hj bench learner``.
 
     mjx-hj train --task safe_grab --obs gt --filter general --out runs/grab [--resume]
     mjx-hj train --task toy --filter single --out runs/toy --epochs 100 --num-envs 64
@@ -6,8 +6,9 @@
     mjx-hj bench learner [--task safe_grab] [--json]
 
 Every :class:`~mjx_hj.train.config.TrainConfig` field is an option (``--critic-lr``,
-``--num-envs``, ...) with the paper's value as default. Tasks come from
-``mjx_hj.envs.make``; ``toy`` is the DriftingBoat toy env (always available).
+``--num-envs``, ...) with the paper's value as default; the config checks every value. Tasks
+come from the registry (``mjx_hj.envs.make``; ``toy`` is the DriftingBoat toy env). Errors are
+raised, never caught here: the ``mjx-hj`` hub prints them as one line (exit code 2).
 """
 
 from __future__ import annotations
@@ -16,9 +17,6 @@ import argparse
 import dataclasses
 import json
 import os
-
-from mjx_hj.hardware import cpu_model
-import sys
 import time
 import types
 import typing
@@ -26,18 +24,14 @@ from typing import Any
 
 import jax
 
+from mjx_hj import envs, validation
 from mjx_hj.envs.base import Env
+from mjx_hj.hardware import best_time_s, describe, hardware_info
 from mjx_hj.train.config import TrainConfig
 
-TOY = "toy"
 SET_BY_NAMED_OPTIONS = ("task", "obs_mode", "filter_kind")  # --task / --obs / --filter
-
-
-def make_env(task: str) -> Env:
-    """The registry's env ``task`` (``toy`` is the DriftingBoat); errors list the tasks."""
-    from mjx_hj.envs import make
-
-    return make(task)
+BUILT_OBS_MODES = ("gt",)  # of mjx_hj.trained.OBS_MODES, what --obs may choose for MJX tasks now
+TOY_OBS_MODE = "toy"  # mjx_hj.trained.OBS_MODES' mode of the toy env: its own state
 
 
 def _option_type(field: dataclasses.Field):
@@ -66,84 +60,66 @@ def add_config_options(parser: argparse.ArgumentParser) -> None:
             group.add_argument(flag, type=kind, default=field.default, help=f"default: {field.default}")
 
 
+def obs_mode_for(task: str, requested: str) -> str:
+    """The observation mode of ``task``: the toy env observes its own state (``toy``); the MJX
+    tasks take ``--obs``, of which only the GT path is built."""
+    if requested not in BUILT_OBS_MODES:
+        raise ValueError(
+            f"--obs {requested!r}: the VL path (pooled latents from mjx_hj.encoders) is not built "
+            f"yet; accepted: {list(BUILT_OBS_MODES)}"
+        )
+    return TOY_OBS_MODE if envs.canonical_name(task) == envs.canonical_name(TOY_OBS_MODE) else requested
+
+
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
     values = {
         f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name not in SET_BY_NAMED_OPTIONS
     }
-    if args.obs not in ("gt",):
-        raise ValueError(
-            f"--obs {args.obs!r}: the VL path (pooled latents from mjx_hj.encoders) is not built "
-            "yet; accepted: ['gt']"
-        )
-    obs_mode = "toy" if args.task == TOY else args.obs
+    obs_mode = obs_mode_for(args.task, args.obs)
     return TrainConfig(task=args.task, obs_mode=obs_mode, filter_kind=getattr(args, "filter", "general"), **values)
 
 
-def _fail(command: str, err: Exception) -> int:
-    print(f"mjx-hj {command}: {err}", file=sys.stderr)
-    return 2
+def check_train_options(args: argparse.Namespace) -> None:
+    """``--stop-after`` >= 1 and ``--time-limit`` > 0 (finite), checked before any work."""
+    if args.stop_after is not None:
+        validation.integer("--stop-after", args.stop_after, 1)
+    if args.time_limit is not None:
+        validation.in_range("--time-limit", args.time_limit, 0.0, low_open=True)
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from mjx_hj.train.loop import train
+    from mjx_hj.train.loop import check_out_dir, train
 
-    try:
-        config = config_from_args(args)
-        env = make_env(args.task)
-        train(env, config, out_dir=args.out, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after,
-              time_limit_s=args.time_limit)
-    except (ValueError, FileNotFoundError, FileExistsError) as err:
-        return _fail("train", err)
+    config = config_from_args(args)
+    check_train_options(args)
+    check_out_dir(args.out, args.resume)
+    env = envs.make(args.task)
+    train(env, config, out_dir=args.out, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after,
+          time_limit_s=args.time_limit)
     print(f"filter saved to {os.path.join(args.out, 'filter')}")
     return 0
 
 
 def run_sweep(args: argparse.Namespace) -> int:
     from mjx_hj.train import sweep
+    from mjx_hj.train.loop import check_out_dir
 
-    try:
-        base = config_from_args(args)
-        vary: dict[str, list[Any]] = {}
-        for item in args.vary:
-            field, sep, values = item.partition("=")
-            field = field.replace("-", "_")
-            if not sep or not values:
-                raise ValueError(f"--vary {item!r}: expected FIELD=V1,V2,...")
-            vary[field] = [sweep.parse_value(base, field, v) for v in values.split(",")]
-        configs = sweep.variants(base, vary)
-        env = make_env(args.task)
-        rows = sweep.sweep(env, base, configs, out_dir=args.out, resume=args.resume, progress=not args.quiet,
-                           eval_episodes=args.eval_episodes)
-    except (ValueError, FileNotFoundError, FileExistsError) as err:
-        return _fail("sweep", err)
+    base = config_from_args(args)
+    vary: dict[str, list[Any]] = {}
+    for item in args.vary:
+        field, sep, values = item.partition("=")
+        field = field.replace("-", "_")
+        if not sep or not values:
+            raise ValueError(f"--vary {item!r}: expected FIELD=V1,V2,...")
+        vary[field] = [sweep.parse_value(base, field, v) for v in values.split(",")]
+    configs = sweep.variants(base, vary)
+    check_out_dir(args.out, args.resume)
+    env = envs.make(args.task)
+    rows = sweep.sweep(env, base, configs, out_dir=args.out, resume=args.resume, progress=not args.quiet,
+                       eval_episodes=args.eval_episodes)
     print(sweep.markdown(rows))
     print(f"tables written to {os.path.join(args.out, 'sweep.md')} and sweep.json")
     return 0
-
-
-
-
-def hardware() -> dict[str, Any]:
-    device = jax.devices()[0]
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {
-        "backend": device.platform,
-        "device": device.device_kind if device.platform != "cpu" else cpu_model(),
-        "devices": jax.device_count(),
-        "cpu_cores": cores,
-        "jax": jax.__version__,
-    }
-
-
-def _best_time(fn, state, repeats: int):
-    """(best seconds of ``repeats`` calls after a warm-up, final state)."""
-    state = jax.block_until_ready(fn(state))
-    best = float("inf")
-    for _ in range(repeats):
-        tick = time.perf_counter()
-        state = jax.block_until_ready(fn(state))
-        best = min(best, time.perf_counter() - tick)
-    return best, state
 
 
 def _epoch_time(env: Env, population, repeats: int):
@@ -151,13 +127,24 @@ def _epoch_time(env: Env, population, repeats: int):
     from mjx_hj.train import loop
 
     tick = time.perf_counter()
-    prog = loop.program(env, loop.Shape.of(population.configs[0], env), population.size, False)
+    prog = loop.program(env, loop.ProgramShape.of(population.configs[0], env), population.size, False)
     hyper, gammas = population.hyper(env.action_size), population.gammas(0)
     epoch = lambda s: prog.epoch(s, hyper, gammas, None)[0]  # noqa: E731
     state = jax.block_until_ready(epoch(prog.init(population.keys(), hyper, None)))  # compiles
     compile_s = time.perf_counter() - tick
-    epoch_s, state = _best_time(epoch, state, repeats)
+    epoch_s, state = best_time_s(epoch, state, repeats)
     return compile_s, epoch_s, state, prog, hyper, gammas
+
+
+def hardware_keys() -> dict[str, Any]:
+    """:func:`mjx_hj.hardware.hardware_info` under ``hardware``, beside the flat keys earlier
+    ``bench learner --json`` output had (``backend``, ``device``, ``devices`` (a count),
+    ``cpu_cores``, ``jax``)."""
+    info = hardware_info()
+    return {
+        "backend": info["backend"], "device": info["device"], "devices": info["device_count"],
+        "cpu_cores": info["cpu_count"], "jax": info["jax"], "hardware": info,
+    }
 
 
 def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sweep: int = 0) -> dict[str, Any]:
@@ -171,10 +158,10 @@ def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sw
     # The two halves alone: grad_steps SAC-HJ updates on the (filled) buffer, and collection.
     learn = jax.jit(jax.vmap(make_learn(prog.actor, prog.critic, config.grad_steps, config.batch_size)))
     learn_only = lambda s: s.replace(training=learn(s.training, s.buffer, gammas, hyper, s.key)[0])  # noqa: E731
-    learn_s, state = _best_time(learn_only, state, repeats)
+    learn_s, state = best_time_s(learn_only, state, repeats)
     collect = jax.jit(jax.vmap(lambda ms, hy: prog.collect(env, ms, hy, ms.key)[0]))
     collect_only = lambda s: s.replace(env_state=collect(s, hyper))  # noqa: E731
-    collect_s, _ = _best_time(collect_only, state, repeats)
+    collect_s, _ = best_time_s(collect_only, state, repeats)
     result = {
         "task": task,
         "batch_size": config.batch_size,
@@ -191,7 +178,7 @@ def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sw
         "collect_env_steps_per_s": round(config.env_steps_per_epoch / collect_s, 1),
         "compile_s": round(compile_s, 2),
         "replay_buffer_bytes": int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))),
-        **hardware(),
+        **hardware_keys(),
     }
     if sweep:
         seeds = loop.Population(tuple(dataclasses.replace(config, seed=config.seed + k) for k in range(sweep)))
@@ -203,18 +190,12 @@ def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sw
 
 def run_bench(args: argparse.Namespace) -> int:
     task = args.task
-    try:
-        env = make_env(task)
-    except ValueError as err:
-        if args.task != "safe_grab":
-            return _fail("bench learner", err)
-        print(f"note: {err}; benchmarking the toy env instead", file=sys.stderr)
-        task, env = TOY, make_env(TOY)
     config = TrainConfig(
-        task=task, obs_mode="toy" if task == TOY else "gt", num_envs=args.num_envs, collect_steps=args.collect_steps,
+        task=task, obs_mode=obs_mode_for(task, "gt"), num_envs=args.num_envs, collect_steps=args.collect_steps,
         grad_steps=args.grad_steps, batch_size=args.batch_size, hidden_size=args.hidden_size, depth=args.depth,
         buffer_capacity=args.buffer_capacity,
     )
+    env = envs.make(task)
     result = bench_learner(env, task, config, args.repeats, args.sweep)
     if args.json:
         print(json.dumps(result))
@@ -231,18 +212,14 @@ def run_bench(args: argparse.Namespace) -> int:
     if args.sweep:
         print(f"  sweep of {args.sweep} variants: epoch {result['sweep_epoch_s']:.3f} s, "
               f"{result['sweep_time_ratio']:.2f} x one variant")
-    print(f"  hardware: {result['backend']} {result['device']} x{result['devices']}, "
-          f"{result['cpu_cores']} cores, jax {result['jax']}")
+    print(f"  hardware: {describe(result['hardware'])}")
     return 0
 
 
 def run_curves(args: argparse.Namespace) -> int:
     from mjx_hj.train import curves
 
-    try:
-        history = curves.read_history(args.run)
-    except (ValueError, FileNotFoundError) as err:
-        return _fail("curves", err)
+    history = curves.read_history(args.run)
     info = curves.summary(history)
     out = args.out or os.path.join(args.run if os.path.isdir(args.run) else os.path.dirname(args.run),
                                    "training_curves.png")
@@ -282,7 +259,7 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
         parser.set_defaults(func=func)
 
     parser = bench.add_parser("learner", help="gradient steps/s and env steps/s during training")
-    parser.add_argument("--task", default="safe_grab", help="task (falls back to toy if the registry is missing)")
+    parser.add_argument("--task", default="safe_grab", help="a registered task (toy: the DriftingBoat toy env)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--batch-size", type=int, default=512)
     parser.add_argument("--hidden-size", type=int, default=512)

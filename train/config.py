@@ -20,11 +20,23 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from mjx_hj import hj
-from mjx_hj.trained import STORAGE_DTYPES
+import numpy as np
 
-FILTER_KINDS = ("general", "single")
-OBS_MODES = ("gt", "vl", "toy")
+from mjx_hj import hj, validation
+from mjx_hj.trained import KINDS as FILTER_KINDS
+from mjx_hj.trained import OBS_MODES, STORAGE_DTYPES
+
+# Scalars become float32 arrays (Hyper): a value beyond this is finite in Python but inf there.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _scalar(name: str, value: Any, low: float, high: float, *, low_open: bool = False) -> float:
+    """``validation.in_range``, whose message names the accepted range for NaN / inf too."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isfinite(value):
+        raise ValueError(
+            f"{name}={value!r} must be a finite number in {validation.interval(low, high, low_open)}"
+        )
+    return validation.in_range(name, value, low, high, low_open=low_open)
 
 
 @struct.dataclass
@@ -128,6 +140,7 @@ class TrainConfig:
     init_from: str | None = None
 
     def __post_init__(self):
+        """Every field checked here, so no run (and no resume comparison) ever sees a NaN."""
         if isinstance(self.single_constraints, list):
             object.__setattr__(self, "single_constraints", tuple(self.single_constraints))
         if self.filter_kind not in FILTER_KINDS:
@@ -136,22 +149,20 @@ class TrainConfig:
             raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
         if self.storage_dtype not in STORAGE_DTYPES:
             raise ValueError(f"storage_dtype {self.storage_dtype!r} is not one of {list(STORAGE_DTYPES)}")
-        if self.single_constraints is not None and self.filter_kind != "single":
-            raise ValueError("single_constraints is only meaningful with filter_kind='single'")
+        self._check_single_constraints()
+        validation.seed("seed", self.seed)
         for name in ("epochs", "num_envs", "collect_steps", "grad_steps", "batch_size",
                      "buffer_capacity", "hidden_size", "checkpoint_every", "log_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
-        if self.depth < 0:
-            raise ValueError(f"depth={self.depth} must be >= 0")
+            validation.integer(name, getattr(self, name), 1)
+        validation.integer("depth", self.depth, 0)
+        if self.total_env_steps is not None:
+            validation.integer("total_env_steps", self.total_env_steps, 1)
         if self.buffer_capacity < self.num_envs:
             raise ValueError(
                 f"buffer_capacity={self.buffer_capacity} must hold one step of all "
                 f"num_envs={self.num_envs} environments"
             )
-        for name in ("behaviour_nominal", "behaviour_actor"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"{name}={getattr(self, name)} must lie in [0, 1]")
+        self._check_scalars()
         if self.behaviour_nominal + self.behaviour_actor > 1.0 + 1e-9:
             raise ValueError(
                 f"behaviour_nominal + behaviour_actor = "
@@ -160,6 +171,29 @@ class TrainConfig:
         hj.from_spec(self.discount)  # raises with the accepted formats
         if self.objective is not None and self.objective not in hj.OBJECTIVES:
             raise ValueError(f"objective {self.objective!r} is not one of {list(hj.OBJECTIVES)} (or None: the task's)")
+
+    def _check_single_constraints(self) -> None:
+        if self.single_constraints is None:
+            return
+        if self.filter_kind != "single":
+            raise ValueError("single_constraints is only meaningful with filter_kind='single'")
+        for k in self.single_constraints:
+            validation.integer("single_constraints entry", k, 0)  # the env bounds it (loop.population_for)
+        if len(set(self.single_constraints)) != len(self.single_constraints):
+            raise ValueError(f"single_constraints={self.single_constraints!r} names a constraint twice")
+
+    def _check_scalars(self) -> None:
+        """The SAC-HJ and behaviour scalars: finite (in float32, as Hyper holds them) and in range."""
+        top = FLOAT32_MAX
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "grad_clip_norm", "init_alpha", "cost_scale"):
+            _scalar(name, getattr(self, name), 0.0, top, low_open=True)
+        for name in ("weight_decay", "exploration_noise"):
+            _scalar(name, getattr(self, name), 0.0, top)
+        _scalar("tau", self.tau, 0.0, 1.0, low_open=True)
+        for name in ("behaviour_nominal", "behaviour_actor"):
+            _scalar(name, getattr(self, name), 0.0, 1.0)
+        for name in ("log_alpha_min", "filter_threshold") + (() if self.target_entropy is None else ("target_entropy",)):
+            _scalar(name, getattr(self, name), -top, top)
 
     # Derived numbers
     @property

@@ -36,7 +36,7 @@ import dataclasses
 import json
 import os
 import time
-from typing import Any
+from typing import Any, Callable, Protocol, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -45,12 +45,13 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from mjx_hj import constraints
+from mjx_hj import constraints, outputs, validation
+from mjx_hj.errors import NonFiniteError
 from mjx_hj.filter import pass_through
 from mjx_hj.envs.base import Env, State, reset_where_done
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 from mjx_hj.train import replay
-from mjx_hj.train.checkpoint import RunCheckpoints
+from mjx_hj.train.checkpoint import RunCheckpoints, refuse_existing_run
 from mjx_hj.train.config import SWEEPABLE, Hyper, TrainConfig
 from mjx_hj.train.curves import HISTORY_FILE
 from mjx_hj.train.sac_hj import Transition, TrainingState, init_training_state, make_learn
@@ -73,7 +74,7 @@ class MemberState:
 
 
 @dataclasses.dataclass(frozen=True)
-class Shape:
+class ProgramShape:
     """The static part of a config: shapes and loop lengths (changing it recompiles)."""
 
     num_envs: int
@@ -86,7 +87,7 @@ class Shape:
     objective: str  # the HJ target (mjx_hj.hj.OBJECTIVES), resolved for the env
 
     @classmethod
-    def of(cls, config: TrainConfig, env: Env) -> "Shape":
+    def of(cls, config: TrainConfig, env: Env) -> "ProgramShape":
         values = {f.name: getattr(config, f.name) for f in dataclasses.fields(cls)}
         values["objective"] = objective_of(env, config)
         return cls(**values)
@@ -124,6 +125,10 @@ class Population:
     @property
     def size(self) -> int:
         return len(self.configs)
+
+    def code_array(self) -> jax.Array | None:
+        """The members' constraint codes as an array (``None``: every reset draws its own)."""
+        return None if self.codes is None else jnp.asarray(self.codes)
 
     def keys(self) -> jax.Array:
         return jnp.stack([
@@ -198,7 +203,7 @@ def draw_modes(key: jax.Array, n: int, hyper: Hyper) -> jax.Array:
 class Program:
     """The jitted init and epoch of one (env, shape, population size), with shardings."""
 
-    def __init__(self, env: Env, shape: Shape, size: int, with_codes: bool):
+    def __init__(self, env: Env, shape: ProgramShape, size: int, with_codes: bool):
         self.env, self.shape, self.size, self.with_codes = env, shape, size, with_codes
         self.mesh = Mesh(np.asarray(jax.devices()), (DATA,))
         devices = self.mesh.size
@@ -230,6 +235,7 @@ class Program:
         self.epoch = jax.jit(
             jax.vmap(self._epoch_member), out_shardings=(self.sharding, replicated), donate_argnums=0
         )
+        self.finite = jax.jit(jax.vmap(finite_training))  # per member: {part: all finite}
 
     def _example_args(self):
         keys = jnp.zeros((self.size, 2), jnp.uint32)
@@ -360,7 +366,7 @@ def _env_key(env: Env) -> Any:
     return env if config is None else (type(env), config)
 
 
-def program(env: Env, shape: Shape, size: int, with_codes: bool) -> Program:
+def program(env: Env, shape: ProgramShape, size: int, with_codes: bool) -> Program:
     """The jitted program, built once per process and reused (tests, sweeps, resumes)."""
     key = (_env_key(env), shape, size, with_codes)
     if key not in _PROGRAMS:
@@ -400,107 +406,309 @@ def run(
     time_limit_s: float | None = None,
     label: str = "train",
 ) -> RunResult:
-    """Train ``population`` on ``env``; see :func:`train`. Returns the stacked final state."""
-    config = population.configs[0]
-    epochs = config.num_epochs
-    prog = program(env, Shape.of(config, env), population.size, population.codes is not None)
-    codes = None if population.codes is None else jnp.asarray(population.codes)
-    hyper = population.hyper(env.action_size)
+    """Train ``population`` on ``env``; see :func:`train`. Returns the stacked final state.
+
+    ``progress``: a progress bar and, at the end, :func:`summary`. ``stop_after=0`` only builds
+    the starting state (fresh, warm-started or restored).
+    """
+    check_limits(stop_after, time_limit_s, fewest_epochs=0)
+    if resume and out_dir is None:
+        raise ValueError("resume=True needs out_dir (where the checkpoints are)")
+    config, lead = population.configs[0], jax.process_index() == 0
+    prog = program(env, ProgramShape.of(config, env), population.size, population.codes is not None)
     with contextlib.ExitStack() as stack:
-        checkpoints = None
-        if out_dir is not None:
-            out_dir = os.path.abspath(os.fspath(out_dir))
-            meta = {
-                "configs": [json.loads(c.to_json()) for c in population.configs],
-                "codes": None if population.codes is None else np.asarray(population.codes).tolist(),
-                "indices": list(population.indices),
-                "env": env.name,
-                "observation_size": env.observation_size,
-                "action_size": env.action_size,
-                "vocabulary": list(vocabulary_of(env, config.task)),
-            }
-            checkpoints = RunCheckpoints(out_dir, meta)
-            stack.callback(checkpoints.close)
-        if resume:
-            if checkpoints is None:
-                raise ValueError("resume=True needs out_dir (where the checkpoints are)")
-            state = checkpoints.restore(prog.abstract)
-        else:
-            if checkpoints is not None:
-                checkpoints.require_fresh()
-            state = prog.init(population.keys(), hyper, codes)
-            if config.init_from:
-                state = warm_start(state, prog, env, population, config.init_from)
+        checkpoints = None if out_dir is None else stack.enter_context(run_directory(out_dir, env, population, resume))
+        state = starting_state(prog, population, checkpoints, resume)
         start = int(np.asarray(state.epoch)[0])
-        end = epochs if stop_after is None else min(epochs, start + stop_after)
-        lead = jax.process_index() == 0
-        writer = bar = curve = None
-        if out_dir is not None and lead:
-            from tensorboardX import SummaryWriter
-
-            # One JSON line per epoch (appended across resumes): the training curves' source.
-            curve = stack.enter_context(open(os.path.join(out_dir, HISTORY_FILE), "a"))
-
-            writer = SummaryWriter(os.path.join(out_dir, "tensorboard"))
-            stack.callback(writer.close)
-        if progress and lead:
-            from tqdm.auto import tqdm
-
-            bar = stack.enter_context(tqdm(total=epochs, initial=start, desc=label, unit="epoch", dynamic_ncols=True))
-        history: list[dict[str, Any]] = []
-        env_steps = population.size * config.env_steps_per_epoch
-        grad_steps = population.size * config.grad_steps
-        # Wall-clock budget (compilation included): stop after the epoch that passes it. The
-        # discount schedule then follows the clock over the budget left after this call's first
-        # (compiling) epoch, from where a resumed run had got to, or the epochs if further ahead.
-        # (Counting compilation in made gamma reach 0.99 within 3 epochs when 8 runs compiled
-        # side by side for 200 s; the critic then locked into V < 0 everywhere: measured.)
-        deadline = None if time_limit_s is None else time.perf_counter() + time_limit_s
-        resumed_at = _last_progress(out_dir) if (resume and deadline is not None) else 0.0
-        clock_from = None
-        progress = None
-        for epoch in range(start, end):
-            tick = time.perf_counter()
-            if deadline is not None:
-                progress = max(config.progress(epoch), resumed_at)
-                if clock_from is not None:
-                    spent = (tick - clock_from) / max(deadline - clock_from, 1e-9)
-                    progress = max(progress, resumed_at + (1.0 - resumed_at) * spent)
-            state, metrics = prog.epoch(state, hyper, population.gammas(epoch, progress), codes)
-            if clock_from is None:
-                clock_from = time.perf_counter()
-            metrics = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
-            wall = time.perf_counter() - tick
-            history.append({"epoch": epoch, "metrics": metrics, "wall_s": wall})
-            done = epoch + 1
-            if curve is not None:
-                curve.write(json.dumps({
-                    "epoch": done, "wall_s": wall, "env_steps_per_s": env_steps / wall,
-                    "grad_steps_per_s": grad_steps / wall, "metrics": metrics,
-                    "progress": config.progress(epoch) if progress is None else min(progress, 1.0),
-                }) + "\n")
-                curve.flush()
-            if writer is not None and (done % config.log_every == 0 or done == end):
-                _log_scalars(writer, metrics, done, env_steps / wall, grad_steps / wall)
-            if bar is not None:
-                mean = {k: float(np.mean(v)) for k, v in metrics.items()}
-                bar.set_postfix_str(
-                    f"env/s {env_steps / wall:,.0f} grad/s {grad_steps / wall:,.0f} "
-                    f"Lq {mean['critic_loss']:.3g} Lpi {mean['actor_loss']:.3g} "
-                    f"gamma {mean['gamma']:.3f} alpha {mean['alpha']:.3g} "
-                    f"V<0 {mean['v_negative_fraction']:.2f}",
-                    refresh=False,
-                )
-                bar.update(1)
-            out_of_time = deadline is not None and time.perf_counter() >= deadline
-            if checkpoints is not None and (done % config.checkpoint_every == 0 or done == end or out_of_time):
-                checkpoints.save(done, state)
-            if out_of_time:
-                break
+        end = config.num_epochs if stop_after is None else min(config.num_epochs, start + stop_after)
+        loggers = epoch_loggers(stack, out_dir if lead else None, config, start, label, bar=progress and lead)
+        clock = Clock() if time_limit_s is None else Budget(time_limit_s, _last_progress(out_dir) if resume else 0.0)
+        state, history = run_epochs(prog, population, state, range(start, end), clock, loggers, checkpoints)
     result = RunResult(state, history, prog, population)
-    if progress and history and jax.process_index() == 0:
-        print(summary(result, epochs))
+    if progress and history and lead:
+        print(summary(result, config.num_epochs))
     return result
+
+
+def run_epochs(
+    prog: Program,
+    population: Population,
+    state: MemberState,
+    epochs: range,
+    clock: "Clock",
+    loggers: Sequence["EpochLogger"],
+    checkpoints: RunCheckpoints | None,
+) -> tuple[MemberState, list[dict[str, Any]]]:
+    """The ``epochs`` of ``population`` from ``state``: each one logged, checked for non-finite
+    values (:func:`check_finite`, before anything is saved) and checkpointed every
+    ``checkpoint_every`` epochs, at the end, and when ``clock`` runs out (which ends the call)."""
+    config = population.configs[0]
+    hyper, codes = population.hyper(prog.env.action_size), population.code_array()
+    env_steps, grad_steps = population.size * config.env_steps_per_epoch, population.size * config.grad_steps
+    history: list[dict[str, Any]] = []
+    clock.start()
+    for epoch in epochs:
+        tick = time.perf_counter()
+        progress = clock.progress(config.progress(epoch), tick)
+        state, metrics = prog.epoch(state, hyper, population.gammas(epoch, progress), codes)
+        clock.first_epoch_done()
+        metrics = {k: np.asarray(v).tolist() for k, v in jax.device_get(metrics).items()}
+        wall, done = time.perf_counter() - tick, epoch + 1
+        history.append({"epoch": epoch, "metrics": metrics, "wall_s": wall})
+        record = EpochRecord(done, epochs.stop, metrics, wall, env_steps / wall, grad_steps / wall, min(progress, 1.0))
+        for logger in loggers:
+            logger.on_epoch(record)
+        check_finite(prog, state, metrics, done, checkpoints)
+        out_of_time = clock.out_of_time()
+        if checkpoints is not None and (done % config.checkpoint_every == 0 or done == epochs.stop or out_of_time):
+            checkpoints.save(done, state)
+        if out_of_time:
+            break
+    return state, history
+
+
+def check_limits(stop_after: int | None, time_limit_s: float | None, fewest_epochs: int = 1) -> None:
+    """``stop_after`` an integer >= ``fewest_epochs``, ``time_limit_s`` finite and >= 0 (None: no limit)."""
+    if stop_after is not None:
+        validation.integer("stop_after", stop_after, fewest_epochs)
+    if time_limit_s is not None:
+        validation.in_range("time_limit_s", time_limit_s, 0.0)
+
+
+def check_out_dir(out_dir: str | os.PathLike, resume: bool, option: str = "--out") -> None:
+    """Before any work: ``out_dir`` can be written, and a fresh run would overwrite nothing there."""
+    outputs.check_output_dir(out_dir, option)
+    if not resume:
+        refuse_existing_run(out_dir)
+
+
+def run_meta(env: Env, population: Population) -> dict[str, Any]:
+    """What a checkpoint records about its run (compared on resume, ``run.json``)."""
+    return {
+        "configs": [json.loads(c.to_json()) for c in population.configs],
+        "codes": None if population.codes is None else np.asarray(population.codes).tolist(),
+        "indices": list(population.indices),
+        "env": env.name,
+        "observation_size": env.observation_size,
+        "action_size": env.action_size,
+        "vocabulary": list(vocabulary_of(env, population.configs[0].task)),
+    }
+
+
+@contextlib.contextmanager
+def run_directory(out_dir: str | os.PathLike, env: Env, population: Population, resume: bool):
+    """``out_dir`` checked (:func:`check_out_dir`), created, and its checkpoints opened; a run
+    that fails leaves no empty directories (``out_dir`` or ``checkpoints/``) behind."""
+    check_out_dir(out_dir, resume, option="out_dir")
+    with outputs.output_dir(out_dir, option="out_dir") as path:
+        checkpoints = RunCheckpoints(str(path), run_meta(env, population))
+        try:
+            yield checkpoints
+        finally:
+            checkpoints.close()
+
+
+def starting_state(
+    prog: Program, population: Population, checkpoints: RunCheckpoints | None, resume: bool
+) -> MemberState:
+    """The newest intact checkpoint's state (``resume``), or fresh (or warm-started) members;
+    a fresh run writes its side files (config.json, ...) once its state is built."""
+    if resume:
+        return checkpoints.restore(prog.abstract)
+    state = prog.init(population.keys(), population.hyper(prog.env.action_size), population.code_array())
+    init_from = population.configs[0].init_from
+    if init_from:
+        state = warm_start(state, prog, prog.env, population, init_from)
+    if checkpoints is not None:
+        checkpoints.write_side_files()
+    return state
+
+
+# --- non-finite training stops the run ------------------------------------------------------------
+
+LOSSES = ("critic_loss", "actor_loss", "alpha_loss")
+
+
+def finite_training(training: TrainingState) -> dict[str, jax.Array]:
+    """Of one member: whether each network's parameters (and log alpha) are all finite."""
+    parts = {
+        "actor parameters": training.actor_params,
+        "critic parameters": training.critic_params,
+        "target critic parameters": training.target_critic_params,
+        "log alpha": training.log_alpha,
+    }
+    return {name: jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]))
+            for name, tree in parts.items()}
+
+
+def check_finite(
+    prog: Program, state: MemberState, metrics: dict[str, list], epoch: int, checkpoints: RunCheckpoints | None
+) -> None:
+    """Raise :class:`~mjx_hj.errors.NonFiniteError` naming the epoch, member and metric if any
+    member's losses or parameters are not finite; nothing of this epoch is saved then."""
+    checks = {name: np.isfinite(np.asarray(metrics[name], np.float64)) for name in LOSSES}
+    checks.update(jax.device_get(prog.finite(state.training)))
+    for name, ok in checks.items():
+        bad = np.flatnonzero(~np.atleast_1d(np.asarray(ok, bool)))
+        if bad.size:
+            latest = None if checkpoints is None else checkpoints.latest()
+            kept = (f"the last good checkpoint (epoch {latest}) stays in {checkpoints.directory}" if latest is not None
+                    else "no checkpoint had been saved")
+            raise NonFiniteError(
+                f"training produced a non-finite {name} in epoch {epoch} (member {int(bad[0])}); stopped without "
+                f"saving that epoch or a filter; {kept}; lower the learning rates or cost_scale and train into "
+                "a new --out"
+            )
+
+
+# --- what the epochs report to, and the clock they run by ---------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class EpochRecord:
+    """What one epoch reports to the :class:`EpochLogger` s."""
+
+    epoch: int  # epochs done, this one included
+    end: int  # the epoch this call stops at (unless its clock runs out first)
+    metrics: dict[str, list]  # name -> one value per member
+    wall_s: float
+    env_steps_per_s: float
+    grad_steps_per_s: float
+    progress: float  # the schedule progress (0..1) the discount was taken at
+
+
+class EpochLogger(Protocol):
+    """Something told about every epoch (brax's ``progress_fn``), closed when the run ends."""
+
+    def on_epoch(self, record: EpochRecord) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class HistoryLog:
+    """``history.jsonl``: one JSON line per epoch, appended across resumes (the training curves' source)."""
+
+    def __init__(self, out_dir: str | os.PathLike):
+        self.file = open(os.path.join(out_dir, HISTORY_FILE), "a")
+
+    def on_epoch(self, record: EpochRecord) -> None:
+        self.file.write(json.dumps({
+            "epoch": record.epoch, "wall_s": record.wall_s, "env_steps_per_s": record.env_steps_per_s,
+            "grad_steps_per_s": record.grad_steps_per_s, "metrics": record.metrics, "progress": record.progress,
+        }) + "\n")
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+class TensorBoardLog:
+    """TensorBoard scalars (``out_dir/tensorboard``) every ``every`` epochs and at the end."""
+
+    def __init__(self, out_dir: str | os.PathLike, every: int):
+        from tensorboardX import SummaryWriter
+
+        self.writer, self.every = SummaryWriter(os.path.join(out_dir, "tensorboard")), every
+
+    def on_epoch(self, record: EpochRecord) -> None:
+        if record.epoch % self.every and record.epoch != record.end:
+            return
+        self.writer.add_scalar("speed/env_steps_per_s", record.env_steps_per_s, record.epoch)
+        self.writer.add_scalar("speed/grad_steps_per_s", record.grad_steps_per_s, record.epoch)
+        for name, values in record.metrics.items():
+            values = np.atleast_1d(values)
+            for k, v in enumerate(values):
+                self.writer.add_scalar(name if len(values) == 1 else f"member{k}/{name}", float(v), record.epoch)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class ProgressBar:
+    """A tqdm bar over all the run's epochs with speed and the members' mean losses."""
+
+    def __init__(self, total: int, initial: int, label: str):
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=total, initial=initial, desc=label, unit="epoch", dynamic_ncols=True)
+
+    def on_epoch(self, record: EpochRecord) -> None:
+        mean = {k: float(np.mean(v)) for k, v in record.metrics.items()}
+        self.bar.set_postfix_str(
+            f"env/s {record.env_steps_per_s:,.0f} grad/s {record.grad_steps_per_s:,.0f} "
+            f"Lq {mean['critic_loss']:.3g} Lpi {mean['actor_loss']:.3g} "
+            f"gamma {mean['gamma']:.3f} alpha {mean['alpha']:.3g} "
+            f"V<0 {mean['v_negative_fraction']:.2f}",
+            refresh=False,
+        )
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def epoch_loggers(
+    stack: contextlib.ExitStack, out_dir: str | os.PathLike | None, config: TrainConfig, start: int, label: str,
+    bar: bool,
+) -> list[EpochLogger]:
+    """History and TensorBoard (where ``out_dir`` is given) and a progress bar (``bar``), each
+    closed by ``stack``."""
+    made: list[Callable[[], EpochLogger]] = []
+    if out_dir is not None:
+        made += [lambda: HistoryLog(out_dir), lambda: TensorBoardLog(out_dir, config.log_every)]
+    if bar:
+        made.append(lambda: ProgressBar(config.num_epochs, start, label))
+    return [stack.enter_context(contextlib.closing(make())) for make in made]
+
+
+class Clock:
+    """Training progress by epochs (``TrainConfig.progress``), no deadline: a run without a time limit."""
+
+    def start(self) -> None:
+        """The epochs begin now."""
+
+    def progress(self, scheduled: float, now: float) -> float:
+        """The discount schedule's progress for an epoch starting at ``now`` whose epoch
+        progress is ``scheduled``."""
+        return scheduled
+
+    def first_epoch_done(self) -> None:
+        """Called after every epoch; the first (compiling) one has just ended the first time."""
+
+    def out_of_time(self) -> bool:
+        return False
+
+
+class Budget(Clock):
+    """A wall-clock budget of ``seconds`` (compilation included): the call stops after the epoch
+    that passes it, and the discount schedule follows the clock over the budget left after the
+    call's first (compiling) epoch, from ``resumed_at`` (the progress a resumed run last logged),
+    or the epochs' progress where that is further ahead.
+
+    (Counting compilation in made gamma reach 0.99 within 3 epochs when 8 runs compiled side
+    by side for 200 s; the critic then locked into V < 0 everywhere: measured.)
+    """
+
+    def __init__(self, seconds: float, resumed_at: float = 0.0):
+        self.seconds, self.resumed_at = seconds, resumed_at
+        self.deadline: float | None = None
+        self.clock_from: float | None = None
+
+    def start(self) -> None:
+        self.deadline = time.perf_counter() + self.seconds
+
+    def progress(self, scheduled: float, now: float) -> float:
+        progress = max(scheduled, self.resumed_at)
+        if self.clock_from is not None:
+            spent = (now - self.clock_from) / max(self.deadline - self.clock_from, 1e-9)
+            progress = max(progress, self.resumed_at + (1.0 - self.resumed_at) * spent)
+        return progress
+
+    def first_epoch_done(self) -> None:
+        if self.clock_from is None:
+            self.clock_from = time.perf_counter()
+
+    def out_of_time(self) -> bool:
+        return time.perf_counter() >= self.deadline
 
 
 def warm_start(state: MemberState, prog: Program, env: Env, population: Population, path: str) -> MemberState:
@@ -543,15 +751,6 @@ def _last_progress(out_dir: str | None) -> float:
             except (json.JSONDecodeError, TypeError, ValueError, AttributeError):
                 continue
     return min(max(last, 0.0), 1.0)
-
-
-def _log_scalars(writer, metrics: dict[str, list], step: int, env_rate: float, grad_rate: float) -> None:
-    writer.add_scalar("speed/env_steps_per_s", env_rate, step)
-    writer.add_scalar("speed/grad_steps_per_s", grad_rate, step)
-    for name, values in metrics.items():
-        values = np.atleast_1d(values)
-        for k, v in enumerate(values):
-            writer.add_scalar(name if len(values) == 1 else f"member{k}/{name}", float(v), step)
 
 
 def summary(result: RunResult, epochs: int) -> str:
@@ -623,14 +822,19 @@ def train(
 
     ``out_dir``: checkpoints (every ``checkpoint_every`` epochs and at the end),
     ``config.json`` and ``vocabulary.json``, TensorBoard scalars and the final filter
-    (``out_dir/filter``). ``resume=True`` continues from the last checkpoint there and
-    gives exactly the result of an uninterrupted run. ``stop_after`` ends this call after
-    that many epochs (with a checkpoint), e.g. to split a run across time-limited jobs;
-    ``time_limit_s`` ends it after the epoch that passes that many seconds (compilation
-    included), also with a checkpoint; its discount schedule then follows the clock over the
-    budget left after the first (compiling) epoch, so it anneals fully within the budget, and a
-    resumed time-limited run continues from the progress its history last logged.
+    (``out_dir/filter``). A fresh run refuses a directory that holds a trained filter or
+    another run's files (:func:`~mjx_hj.train.checkpoint.refuse_existing_run`).
+    ``resume=True`` continues from the newest intact checkpoint there and gives exactly the
+    result of an uninterrupted run. ``stop_after`` (>= 1) ends this call after that many
+    epochs (with a checkpoint), e.g. to split a run across time-limited jobs; ``time_limit_s``
+    (>= 0) ends it after the epoch that passes that many seconds (compilation included), also
+    with a checkpoint; its discount schedule then follows the clock over the budget left after
+    the first (compiling) epoch, so it anneals fully within the budget, and a resumed
+    time-limited run continues from the progress its history last logged (:class:`Budget`).
+    ``progress``: a progress bar and a summary at the end. A non-finite loss or parameter
+    stops training with :class:`~mjx_hj.errors.NonFiniteError` (no filter saved).
     """
+    check_limits(stop_after, time_limit_s)
     population = population_for(env, config)
     result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, stop_after=stop_after,
                  time_limit_s=time_limit_s)
@@ -638,4 +842,3 @@ def train(
     if out_dir is not None and jax.process_index() == 0:
         trained.save(os.path.join(os.fspath(out_dir), "filter"))
     return trained
-
