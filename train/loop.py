@@ -414,6 +414,8 @@ def run(
     check_limits(stop_after, time_limit_s, fewest_epochs=0)
     if resume and out_dir is None:
         raise ValueError("resume=True needs out_dir (where the checkpoints are)")
+    if out_dir is not None:
+        check_out_dir(out_dir, resume, option="out_dir")  # before any work
     config, lead = population.configs[0], jax.process_index() == 0
     prog = program(env, ProgramShape.of(config, env), population.size, population.codes is not None)
     with contextlib.ExitStack() as stack:
@@ -497,9 +499,8 @@ def run_meta(env: Env, population: Population) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def run_directory(out_dir: str | os.PathLike, env: Env, population: Population, resume: bool):
-    """``out_dir`` checked (:func:`check_out_dir`), created, and its checkpoints opened; a run
+    """``out_dir`` (checked by :func:`check_out_dir`) created and its checkpoints opened; a run
     that fails leaves no empty directories (``out_dir`` or ``checkpoints/``) behind."""
-    check_out_dir(out_dir, resume, option="out_dir")
     with outputs.output_dir(out_dir, option="out_dir") as path:
         checkpoints = RunCheckpoints(str(path), run_meta(env, population))
         try:
