@@ -38,7 +38,7 @@ def test_config_defaults_are_the_papers_table_and_round_trip_json():
         (dict(filter_kind="both"), "filter_kind 'both' is not one of ['general', 'single']"),
         (dict(discount="cosine:1"), "unknown discount schedule 'cosine'"),
         (dict(behaviour_nominal=0.8, behaviour_actor=0.5), "exceeds 1"),
-        (dict(num_envs=0), "num_envs=0 must be >= 1"),
+        (dict(num_envs=0), "num_envs=0 is outside the accepted range [1, inf)"),
         (dict(single_constraints=(0,)), "only meaningful with filter_kind='single'"),
     ],
 )

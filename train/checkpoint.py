@@ -103,6 +103,9 @@ class CheckpointFallbackWarning(UserWarning):
 
 
 class RunCheckpoints:
+    """The checkpoints of one run in ``out_dir/checkpoints`` and its side files; ``meta``
+    (:func:`mjx_hj.train.loop.run_meta`) is stored with every checkpoint and compared on resume."""
+
     def __init__(self, out_dir: str, meta: dict[str, Any], max_to_keep: int = 2):
         self.out_dir = os.path.abspath(out_dir)
         self.directory = os.path.join(self.out_dir, CHECKPOINTS)

@@ -27,6 +27,12 @@ process before anything else touches jax, then run the same ``train(...)`` every
 ``jax.devices()`` then spans all hosts, the mesh and shardings above become global, and
 orbax writes each checkpoint cooperatively (give every process the same ``out_dir`` on a
 shared file system). Only process 0 should print (``jax.process_index() == 0``).
+
+*Around the epochs* (:func:`run` sets them up, :func:`run_epochs` runs them): the
+:class:`EpochLogger` s (``history.jsonl``, TensorBoard, a progress bar) are told about every
+epoch; a :class:`Clock` (epochs only) or :class:`Budget` (a wall-clock limit) gives the
+discount schedule's progress and says when to stop; after every epoch a non-finite loss or
+parameter raises :class:`~mjx_hj.errors.NonFiniteError` before anything is saved.
 """
 
 from __future__ import annotations
