@@ -60,7 +60,8 @@ def refuse_existing_run(out_dir: str | os.PathLike) -> None:
     marks = [name + ("/" if (path / name).is_dir() else "") for name in FILTER_MARKS if (path / name).exists()]
     if marks:
         found.append(f"a trained filter ({', '.join(marks)})")
-    files = [name for name in RUN_FILES if (path / name).exists()]
+    own = ("config.json",) if (path / "spec.json").exists() else ()  # a trained filter's own config.json
+    files = [name for name in RUN_FILES if (path / name).exists() and name not in own]
     if files:
         found.append(f"run files ({', '.join(files)})")
     if found:
