@@ -19,9 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-
-from mjx_hj.hardware import cpu_model
 import resource
 import sys
 import time
@@ -33,6 +30,8 @@ import jax.numpy as jnp
 
 import mjx_hj.envs as envs_lib
 from mjx_hj.envs.base import Env, State
+from mjx_hj.hardware import describe, hardware_info
+from mjx_hj.validation import integer
 
 TOY_TASK = "toy"
 
@@ -45,18 +44,6 @@ def bench_task_names() -> tuple[str, ...]:
 def make_task(name: str) -> Env:
     """The registry's env ``name``; its ValueError lists the registered tasks."""
     return envs_lib.make(name)
-
-
-def device_description() -> tuple[str, str]:
-    """(backend, device) where device is the accelerator kind or, on CPU, the CPU model."""
-    device = jax.devices()[0]
-    if device.platform == "cpu":
-        return "cpu", f"{cpu_model()} ({jax.device_count()} jax device, {_cpu_count()} cores)"
-    return device.platform, f"{device.device_kind} (x{jax.device_count()})"
-
-
-def _cpu_count() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def peak_memory() -> dict[str, float]:
@@ -91,8 +78,7 @@ def rollout_fn(env: Env, steps: int) -> Callable[[State], State]:
 
 def bench_env(env: Env, task: str, batch: int, steps: int, seed: int = 0) -> dict[str, Any]:
     """Throughput figures of ``steps`` nominal control steps on ``batch`` copies of ``env``."""
-    if batch < 1 or steps < 1:
-        raise ValueError(f"--batch and --steps must be >= 1, got batch={batch} steps={steps}")
+    batch, steps = integer("--batch", batch, 1), integer("--steps", steps, 1)
     keys = jax.random.split(jax.random.PRNGKey(seed), batch)
 
     start = time.perf_counter()
@@ -108,9 +94,9 @@ def bench_env(env: Env, task: str, batch: int, steps: int, seed: int = 0) -> dic
     final = jax.block_until_ready(rollout(state))
     run_s = time.perf_counter() - start
 
-    substeps = int(getattr(env, "physics_substeps", 1))
+    substeps = int(env.physics_substeps)
     control_steps = batch * steps
-    backend, device = device_description()
+    hardware = hardware_info()
     return {
         "task": task,
         "batch": batch,
@@ -123,9 +109,14 @@ def bench_env(env: Env, task: str, batch: int, steps: int, seed: int = 0) -> dic
         "run_s": round(run_s, 4),
         "finite": bool(jnp.all(jnp.isfinite(final.obs))),
         **peak_memory(),
-        "backend": backend,
-        "device": device,
-        "jax": jax.__version__,
+        # The machine, from mjx_hj.hardware (the one home of hardware facts for benchmarks).
+        "backend": hardware["backend"],
+        "device": hardware["device"],
+        "device_count": hardware["device_count"],
+        "cpu": hardware["cpu"],
+        "cpu_count": hardware["cpu_count"],
+        "jax": hardware["jax"],
+        "hardware": describe(hardware),
     }
 
 
@@ -142,7 +133,7 @@ def _print_human(result: dict[str, Any]) -> None:
         if "device_mb_limit" in result:
             memory += f" of {result['device_mb_limit']:,.0f} MB"
     print(memory)
-    print(f"  backend          {result['backend']}: {result['device']}, jax {result['jax']}")
+    print(f"  hardware         {result['hardware']}")
     if not result["finite"]:
         print("  WARNING: non-finite observations after the rollout")
 
@@ -153,11 +144,7 @@ def run_bench_env(args: argparse.Namespace) -> int:
     else:
         tasks = (args.task,)
     for task in tasks:
-        try:
-            env = make_task(task)
-        except ValueError as err:
-            print(f"mjx-hj bench env: {err}", file=sys.stderr)
-            return 2
+        env = make_task(task)  # an unknown name raises ValueError: the hub prints it (exit 2)
         result = bench_env(env, task, args.batch, args.steps, args.seed)
         if args.json:
             print(json.dumps(result), flush=True)

@@ -25,7 +25,7 @@ import numpy as np
 from mujoco import mjx
 
 from mjx_hj.envs import distances
-from mjx_hj.envs.base import State
+from mjx_hj.envs.base import ConstrainedEnv, State
 from mjx_hj.envs.robot import FINGER_OPEN, GRASP_OFFSET, PandaScene
 
 # TCP orientation with the gripper pointing down and the fingers closing along world x.
@@ -78,8 +78,11 @@ def towards(current: jax.Array, target: jax.Array, scale: jax.Array, speed: floa
     return jnp.clip((target - current) / scale, -speed, speed)
 
 
-class PandaTask:
-    """Base of the MJX Panda tasks; subclasses build the scene and define the task."""
+class PandaTask(ConstrainedEnv):
+    """Base of the MJX Panda tasks; subclasses build the scene and define the task.
+
+    ``_init_scene`` sets the protocol's ``mj_model`` and ``physics_substeps`` from the scene.
+    """
 
     scene: PandaScene
     control: ControlConfig

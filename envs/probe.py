@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from mjx_hj.envs.base import Env, State
+from mjx_hj.envs.base import State, Wrapper
 from mjx_hj.envs.manipulation import DOWN, AvoidTask, orientation_error, towards
 
 APPROACHES = ("obstacle", "benign")
@@ -37,52 +37,42 @@ class ProbeConfig:
     reach_height: float = 0.10  # the reach aims at min(object height, this) + 5 mm
 
 
-class TouchProbe(Env):
-    """An avoid task with the probe's two-object scenes and a reach-to-touch nominal."""
+class TouchProbe(Wrapper):
+    """An avoid task with the probe's two-object scenes and a reach-to-touch nominal.
 
-    def __init__(self, base: AvoidTask, approach: str, config: ProbeConfig | None = None):
+    A :class:`~mjx_hj.envs.base.Wrapper`: sizes, vocabulary, ``filter_passthrough``,
+    ``hj_objective``, ``mj_model`` (videos) and ``physics_substeps`` are the task's; the scenes,
+    the dynamics' episode end, the nominal, ``config`` (a :class:`ProbeConfig`),
+    ``episode_length`` and ``name`` are the probe's.
+    """
+
+    def __init__(self, env: AvoidTask, approach: str, config: ProbeConfig | None = None):
         if approach not in APPROACHES:
             raise ValueError(f"unknown approach {approach!r}; accepted: {list(APPROACHES)}")
-        if not isinstance(base, AvoidTask):
+        if not isinstance(env, AvoidTask):
             raise ValueError(
-                f"the constraint probe needs an avoid task (safe_grab, safe_wipe), got {base.name}"
+                f"the constraint probe needs an avoid task (safe_grab, safe_wipe), got {env.name}"
             )
-        self.base, self.approach = base, approach
-        self.config = config or ProbeConfig()
-        self.filter_passthrough = base.filter_passthrough
+        super().__init__(env)
+        self.approach = approach
+        self._config = config or ProbeConfig()
 
-    # ---- protocol (what the rollout, filters and videos read) ----
+    # ---- protocol members the probe overrides (the rest forward to the task) ----
+    @property
+    def config(self) -> ProbeConfig:
+        return self._config
+
     @property
     def name(self) -> str:
-        return f"{self.base.name}Probe[{self.approach}]"
-
-    @property
-    def observation_size(self) -> int:
-        return self.base.observation_size
-
-    @property
-    def action_size(self) -> int:
-        return self.base.action_size
-
-    @property
-    def constraint_size(self) -> int:
-        return self.base.constraint_size
-
-    @property
-    def vocabulary(self) -> tuple[str, ...]:
-        return self.base.vocabulary
+        return f"{self.env.name}Probe[{self.approach}]"
 
     @property
     def episode_length(self) -> int:
         return self.config.episode_length
 
-    def __getattr__(self, name):  # scene, mj_model, ... for rendering
-        if name == "base":
-            raise AttributeError(name)
-        return getattr(self.base, name)
-
+    # Equal probes (same task class and config, approach, probe config) share compiled rollouts.
     def __hash__(self) -> int:
-        return hash((type(self), type(self.base), getattr(self.base, "config", None), self.approach, self.config))
+        return hash((type(self), type(self.env), self.env.config, self.approach, self.config))
 
     def __eq__(self, other) -> bool:
         return isinstance(other, TouchProbe) and hash(self) == hash(other)
@@ -95,7 +85,7 @@ class TouchProbe(Env):
 
     def reset_with_constraint(self, rng: jax.Array, code: jax.Array) -> State:
         """The probe scene of ``rng``; ``code`` must name one object (the obstacle)."""
-        c, base = self.config, self.base
+        c, base = self.config, self.env
         obstacle = jnp.argmax(code).astype(jnp.int32)
         # The benign object: drawn from rng among the objects the constraint does not name.
         benign_pick = jax.random.randint(jax.random.fold_in(rng, 12), (), 0, self.constraint_size - 1)
@@ -117,13 +107,13 @@ class TouchProbe(Env):
 
     # ---- dynamics ----
     def step(self, state: State, action: jax.Array) -> State:
-        return self._finish(self.base.step(state, action))
+        return self._finish(self.env.step(state, action))
 
     def touching(self, state: State) -> jax.Array:
         """The manipulator is within d_thresh of the approached object."""
         d = state.data["physics"]
-        dist = self.base.distances_to_objects(d, self.base.manipulator_shapes(d))
-        return dist[state.data["probe_object"]] < self.base.config.d_thresh
+        dist = self.env.distances_to_objects(d, self.env.manipulator_shapes(d))
+        return dist[state.data["probe_object"]] < self.env.config.d_thresh
 
     def _finish(self, state: State) -> State:
         touched = self.touching(state)
@@ -135,7 +125,7 @@ class TouchProbe(Env):
 
     def nominal_action(self, state: State) -> jax.Array:
         """Reach straight for the approached object (gripper open, pointing down)."""
-        base, d = self.base, state.data["physics"]
+        base, d = self.env, state.data["physics"]
         k = state.data["probe_object"]
         height = jnp.asarray([s.height for s in base.specs])[k]
         target = jnp.append(d.mocap_pos[base._object_mocap][k, :2],

@@ -26,7 +26,7 @@ from mujoco import mjx
 
 from mjx_hj import constraints
 from mjx_hj.envs import distances
-from mjx_hj.envs.base import Env, State
+from mjx_hj.envs.base import State
 from mjx_hj.envs.manipulation import (
     AvoidTask, ControlConfig, PickPlaceGains, ROBOT_STATE_SIZE,
     pick_place_action, quat_yaw, yaw_quat,
@@ -74,7 +74,7 @@ def object_xml(i: int, spec: ObjectSpec) -> str:
     )
 
 
-class SafeGrab(AvoidTask, Env):
+class SafeGrab(AvoidTask):
     """Observation: robot (23) + object poses (3 x 7) + block pose (7) + goal (3) + multi-hot (3)."""
 
     filter_passthrough = (6,)  # the gripper command: the filter steers, the nominal grasps

@@ -24,7 +24,7 @@ from mujoco import mjx
 
 from mjx_hj import constraints
 from mjx_hj.envs import distances
-from mjx_hj.envs.base import Env, State
+from mjx_hj.envs.base import State
 from mjx_hj.envs.manipulation import DOWN, AvoidTask, ControlConfig, ROBOT_STATE_SIZE, towards, yaw_quat
 from mjx_hj.envs.objects import obstacle
 from mjx_hj.envs.robot import TCP_DEPTH, PandaScene, SceneOptions, scene_xml
@@ -58,7 +58,7 @@ def default_config() -> SafeWipeConfig:
     return SafeWipeConfig()
 
 
-class SafeWipe(AvoidTask, Env):
+class SafeWipe(AvoidTask):
     """Observation: robot (23) + object poses (3 x 7) + patch centre (3) + multi-hot (3)."""
 
     def __init__(self, config: SafeWipeConfig | None = None):

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 from mujoco import mjx
 
 from mjx_hj import constraints
-from mjx_hj.envs.base import Env, State
+from mjx_hj.envs.base import State
 from mjx_hj.envs.manipulation import (
     ControlConfig, PandaTask, PickPlaceGains, ROBOT_STATE_SIZE,
     pick_place_action, quat_yaw, yaw_quat,
@@ -95,10 +95,9 @@ def _block_xml(color: str) -> str:
     )
 
 
-class StackBlocks(PandaTask, Env):
+class StackBlocks(PandaTask):
     """Observation: robot (23) + block poses (n x 7, colour order) + target one-hot (n)."""
 
-    task_name = "stack_blocks"
     # The filter steers the TCP's horizontal motion only (h depends on nothing else); height,
     # orientation and gripper come from the nominal. Steering all six let the actor tilt the hand
     # and lift it to z ~ 0.47 m; the nominal's first corrective step then swung the TCP back out
@@ -350,16 +349,12 @@ class StackBlocks(PandaTask, Env):
 class StackBlocks3(StackBlocks):
     """Stack Blocks-3: green, blue and red cubes."""
 
-    task_name = "stack_blocks_3"
-
     def __init__(self, config: StackBlocksConfig | None = None):
         super().__init__(config or default_config_stack_blocks_3())
 
 
 class StackBlocks4(StackBlocks):
     """Stack Blocks-4: green, blue, red and white cubes."""
-
-    task_name = "stack_blocks_4"
 
     def __init__(self, config: StackBlocksConfig | None = None):
         super().__init__(config or default_config_stack_blocks_4())

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_hj.envs.base import Env, State
+from mjx_hj.envs.base import ConstrainedEnv, State
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,7 +43,7 @@ def default_config() -> DriftingBoatConfig:
     return DriftingBoatConfig()
 
 
-class DriftingBoat(Env):
+class DriftingBoat(ConstrainedEnv):
     """Observation ``[x, y, goal_y, designated rocks (multi-hot)]``; action ``[-1, 1]^2``."""
 
     def __init__(self, config: DriftingBoatConfig | None = None):
@@ -70,6 +70,11 @@ class DriftingBoat(Env):
     @property
     def constraint_size(self) -> int:
         return len(self.config.rock_centers)
+
+    @property
+    def vocabulary(self) -> tuple[str, ...]:
+        """One word per rock: the toy env has no constraint language (``constraint_<i>``)."""
+        return tuple(f"constraint_{i}" for i in range(self.constraint_size))
 
     def failure_margin(self, position: jax.Array, code: jax.Array) -> jax.Array:
         dist = jnp.linalg.norm(position[..., None, :] - self._centers, axis=-1)

@@ -45,9 +45,9 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from mjx_hj import constraints
 from mjx_hj.filter import pass_through
-from mjx_hj.envs.base import Env, State, reset_where_done
+from mjx_hj.envs.base import ConstrainedEnv, Env, State, Wrapper, reset_where_done
+from mjx_hj.envs.wrappers import WithConstraint
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 from mjx_hj.train import replay
 from mjx_hj.train.checkpoint import RunCheckpoints
@@ -154,36 +154,13 @@ def population_for(env: Env, config: TrainConfig) -> Population:
 
 
 def constraint_size(env: Env) -> int:
-    if not hasattr(env, "constraint_size") or not hasattr(env, "reset_with_constraint"):
+    """Entries of ``env``'s constraint code; an env without constraints cannot train Single filters."""
+    if not isinstance(env, ConstrainedEnv):
         raise ValueError(
-            f"{env.name} has no constraint_size / reset_with_constraint, so Single filters "
-            "cannot be trained on it; use filter_kind='general'"
+            f"{env.name} is not a ConstrainedEnv (no constraint_size / reset_with_constraint), "
+            "so Single filters cannot be trained on it; use filter_kind='general'"
         )
     return int(env.constraint_size)
-
-
-class WithConstraint(Env):
-    """``env`` whose every reset (also auto-resets) uses the constraint ``code``."""
-
-    def __init__(self, env: Env, code: jax.Array):
-        self.env, self.code = env, code
-
-    def reset(self, rng):
-        return self.env.reset_with_constraint(rng, self.code)
-
-    def step(self, state, action):
-        return self.env.step(state, action)
-
-    def nominal_action(self, state):
-        return self.env.nominal_action(state)
-
-    @property
-    def observation_size(self):
-        return self.env.observation_size
-
-    @property
-    def action_size(self):
-        return self.env.action_size
 
 
 def draw_modes(key: jax.Array, n: int, hyper: Hyper) -> jax.Array:
@@ -212,7 +189,7 @@ class Program:
             )
         self.actor = Actor(env.action_size, shape.hidden_size, shape.depth)
         self.critic = TwinCritic(shape.hidden_size, shape.depth)
-        self.passthrough = tuple(getattr(env, "filter_passthrough", ()))
+        self.passthrough = tuple(env.filter_passthrough)
         batch_sharding = NamedSharding(self.mesh, P(DATA))
         self.learn = make_learn(
             self.actor, self.critic, shape.grad_steps, shape.batch_size,
@@ -351,13 +328,18 @@ _PROGRAMS: dict[tuple, Program] = {}
 
 
 def _env_key(env: Env) -> Any:
-    """Envs of one class with equal (hashable) configs behave alike, so they share programs."""
-    config = getattr(env, "config", None)
+    """Envs of one class with equal (hashable) configs behave alike, so they share programs.
+
+    A wrapper also depends on the env it wraps, so it is its own key (its ``__hash__``: object
+    identity unless the wrapper defines one), as is an env whose config is not hashable.
+    """
+    if isinstance(env, Wrapper):
+        return env
     try:
-        hash(config)
+        hash(env.config)
     except TypeError:
         return env
-    return env if config is None else (type(env), config)
+    return (type(env), env.config)
 
 
 def program(env: Env, shape: Shape, size: int, with_codes: bool) -> Program:
@@ -378,15 +360,11 @@ class RunResult:
     population: Population
 
 
-def vocabulary_of(env: Env, task: str) -> tuple[str, ...]:
-    """The constraint words in multi-hot order (env attribute, task vocabulary, or indices)."""
-    vocab = getattr(env, "vocabulary", None)
-    if vocab is not None:
-        return tuple(getattr(vocab, "training", vocab))
-    size = getattr(env, "constraint_size", 0)
-    if task in constraints.VOCABULARIES and len(constraints.vocabulary(task).training) == size:
-        return constraints.vocabulary(task).training
-    return tuple(f"constraint_{i}" for i in range(size))
+def vocabulary_of(env: ConstrainedEnv, task: str) -> tuple[str, ...]:
+    """The constraint words in multi-hot order: ``env.vocabulary`` (``task`` is unused; the
+    env alone defines its words, kept in the signature for existing callers)."""
+    del task
+    return tuple(env.vocabulary)
 
 
 def run(
@@ -585,10 +563,10 @@ def filter_spec(env: Env, config: TrainConfig, n_filters: int) -> FilterSpec:
         obs_mode=config.obs_mode,
         kind=config.filter_kind,
         n_filters=n_filters,
-        vocabulary=vocabulary_of(env, config.task),
+        vocabulary=tuple(env.vocabulary),
         config_json=config.to_json(),
         storage_dtype=config.storage_dtype,
-        passthrough_dims=tuple(getattr(env, "filter_passthrough", ())),
+        passthrough_dims=tuple(env.filter_passthrough),
         objective=objective_of(env, config),
     )
 
