@@ -246,7 +246,7 @@ def rollout_frames(
     or a list of States. Captions (e.g. the constraint text) come first, then "step t"
     when ``show_step``; ``intervened`` marks the steps where the filter acted.
     """
-    model = getattr(env, "mj_model", None)
+    model = env.mj_model
     if model is None:
         raise ValueError(
             f"{type(env).__name__} has no mj_model: rollout videos need an MJX task env"
