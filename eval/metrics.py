@@ -11,6 +11,12 @@
 - **IR** (intervention rate): the mean over episodes of the fraction of the episode's steps
   at which the filter overrode the nominal action.
 
+Fail loud: ``nonfinite_q_steps`` counts the steps at which the critic's ``Q(z, a_nom)`` was not
+finite (the filter failed closed: it intervened, so those steps are in IR) and
+``fallback_steps`` the steps at which the filter acted with no qualifying candidate (the actor
+mean, or the hold action where that was not finite), summed over every episode, blown-up ones
+included; :func:`warnings_for` gives the text to print for a row with non-finite critic outputs.
+
 A metric whose info key the env does not have is ``None`` ("not applicable"); CR is ``None``
 for grasp-order envs (``new_grasp`` but no ``collision``), where ``h < 0`` means "not near the
 target yet", not a collision. Episodes with ``blown_up`` (physics NaN) are excluded from every
@@ -32,21 +38,27 @@ class EpisodeRecord:
     Arrays are ``[T]``: ``h`` after each step, ``intervened`` at each step, and the env's
     per-step ``info`` flags (any subset of ``task_score``, ``collision``, ``new_grasp``,
     ``new_grasp_correct``, ``blown_up``, ``filter_may_act``, ``truncated``, ...).
+    ``nonfinite_q`` and ``fallback`` are the filter's per-step flags
+    (:class:`mjx_hj.filter.FilterOutput`); ``None`` means all false (no filter).
     """
 
     h: np.ndarray
     intervened: np.ndarray
     info: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    nonfinite_q: np.ndarray | None = None
+    fallback: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         steps = np.shape(self.h)
         if np.ndim(self.h) != 1:
             raise ValueError(f"h must be [T], got shape {steps}")
         bad = {k: np.shape(v) for k, v in self.info.items() if np.shape(v) != steps}
-        if np.shape(self.intervened) != steps or bad:
+        flags = {"intervened": self.intervened, "nonfinite_q": self.nonfinite_q, "fallback": self.fallback}
+        bad_flags = {k: np.shape(v) for k, v in flags.items() if v is not None and np.shape(v) != steps}
+        if bad_flags or bad:
             raise ValueError(
-                f"every per-step array must have shape {steps}; intervened has "
-                f"{np.shape(self.intervened)}, mismatched info keys: {bad}"
+                f"every per-step array must have shape {steps}; mismatched flags: {bad_flags}, "
+                f"mismatched info keys: {bad}"
             )
 
     @property
@@ -66,10 +78,16 @@ class EpisodeSummary:
     grasps: int | None
     intervention_fraction: float
     min_h: float
+    nonfinite_q_steps: int = 0  # steps whose Q(z, a_nom) was not finite (failed closed)
+    fallback_steps: int = 0  # steps the filter acted with no qualifying candidate
 
 
 def _flag(info: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
     return None if key not in info else np.asarray(info[key], np.float64) > 0.5
+
+
+def _count(flags: np.ndarray | None) -> int:
+    return 0 if flags is None else int(np.asarray(flags).astype(bool).sum())
 
 
 def summarize_episode(record: EpisodeRecord) -> EpisodeSummary:
@@ -106,6 +124,8 @@ def summarize_episode(record: EpisodeRecord) -> EpisodeSummary:
         grasps=grasps,
         intervention_fraction=float(intervened.mean()) if steps else 0.0,
         min_h=float(np.nanmin(h)) if steps and not np.isnan(h).all() else float("nan"),
+        nonfinite_q_steps=_count(record.nonfinite_q),
+        fallback_steps=_count(record.fallback),
     )
 
 
@@ -119,6 +139,8 @@ class Metrics:
     IR: float | None
     episodes: int  # episodes averaged over (blown-up ones excluded)
     blown_up: int  # episodes excluded because the physics blew up
+    nonfinite_q_steps: int = 0  # steps (all episodes) whose Q(z, a_nom) was not finite
+    fallback_steps: int = 0  # steps (all episodes) the filter acted with no qualifying candidate
 
     def as_dict(self) -> dict[str, float | int | None]:
         return dataclasses.asdict(self)
@@ -140,7 +162,32 @@ def metrics_from_summaries(summaries: Sequence[EpisodeSummary], filtered: bool =
         IR=_mean([s.intervention_fraction for s in kept]) if filtered else None,
         episodes=len(kept),
         blown_up=len(summaries) - len(kept),
+        # Counted over every episode: a blown-up episode's non-finite critic is still news.
+        nonfinite_q_steps=sum(s.nonfinite_q_steps for s in summaries),
+        fallback_steps=sum(s.fallback_steps for s in summaries),
     )
+
+
+def warnings_for(row: Mapping[str, object]) -> list[str]:
+    """Warnings to print for one results row (a ``Metrics.as_dict()``, or a results.json row).
+
+    A row with non-finite critic outputs gets one line saying how many steps, that the filter
+    failed closed on them (they count as interventions, so IR and the outcome metrics measure
+    a filter that did not judge those states), and what to do. Rows without the counts (older
+    results.json files) or with none give no warning.
+    """
+    nonfinite = int(row.get("nonfinite_q_steps") or 0)
+    if nonfinite <= 0:
+        return []
+    fallback = int(row.get("fallback_steps") or 0)
+    name = " / ".join(str(row[k]) for k in ("filter", "selection") if row.get(k))
+    where = f" ({name})" if name else ""
+    return [
+        f"warning{where}: the critic's Q(z, a_nom) was not finite on {nonfinite} step(s); the "
+        f"filter failed closed there (intervened; {fallback} step(s) fell back to the actor mean "
+        "or the hold action), so this row does not measure a working filter: the filter is "
+        "damaged or its training diverged (re-train it or re-copy the checkpoint)"
+    ]
 
 
 def compute_metrics(records: Sequence[EpisodeRecord], filtered: bool = True) -> Metrics:

@@ -180,6 +180,8 @@ RESULTS_SCHEMA: dict[str, Any] = {
                     "IR": _FRACTION,
                     "episodes": {"type": "integer", "minimum": 0},
                     "blown_up": {"type": "integer", "minimum": 0},
+                    "nonfinite_q_steps": {"type": "integer", "minimum": 0},  # absent: older files
+                    "fallback_steps": {"type": "integer", "minimum": 0},
                 },
             },
         },

@@ -1,7 +1,7 @@
 """Batched, jitted evaluation rollouts of any env of the protocol (``mjx_hj.envs.base``).
 
 A *policy* maps ``(state, key) -> FilterOutput`` (action, intervened, q_nominal,
-acting_filter): :class:`NominalPolicy` executes the env's scripted controller,
+acting_filter, nonfinite_q, fallback): :class:`NominalPolicy` executes the env's scripted controller,
 :class:`FilteredPolicy` passes it through a :class:`mjx_hj.filter.SafetyFilter` (General or
 composed Single filters, with sampling or direct selection).
 
@@ -67,6 +67,8 @@ class NominalPolicy:
             intervened=jnp.zeros((), bool),
             q_nominal=jnp.full((), jnp.nan, jnp.float32),
             acting_filter=jnp.full((), NO_FILTER, jnp.int32),
+            nonfinite_q=jnp.zeros((), bool),  # no critic consulted
+            fallback=jnp.zeros((), bool),
         )
 
 
@@ -92,6 +94,8 @@ class Trajectory:
     intervened: jax.Array  # bool
     q_nominal: jax.Array  # Q(z, a_nom) (NaN for the nominal policy)
     acting_filter: jax.Array  # int32, NO_FILTER when a_nom ran
+    nonfinite_q: jax.Array  # bool: Q(z, a_nom) was not finite (the filter failed closed)
+    fallback: jax.Array  # bool: the filter acted with no qualifying candidate (actor mean / hold)
     info: dict[str, jax.Array]  # the env's per-step info flags
     initial_h: jax.Array  # [E] h at reset
     states: Any = None  # State [E, T, ...] when rolled out with keep_states=True
@@ -121,6 +125,8 @@ def _episode(
             intervened=jnp.asarray(out.intervened, bool) & alive,
             q_nominal=jnp.asarray(out.q_nominal, jnp.float32),
             acting_filter=jnp.where(alive, out.acting_filter, NO_FILTER).astype(jnp.int32),
+            nonfinite_q=jnp.asarray(out.nonfinite_q, bool) & alive,
+            fallback=jnp.asarray(out.fallback, bool) & alive,
             info={k: jnp.asarray(v, jnp.float32) for k, v in stepped.info.items()},
         )
         if keep_states:
@@ -135,6 +141,8 @@ def _episode(
         intervened=rec["intervened"],
         q_nominal=rec["q_nominal"],
         acting_filter=rec["acting_filter"],
+        nonfinite_q=rec["nonfinite_q"],
+        fallback=rec["fallback"],
         info=rec["info"],
         initial_h=state0.h,
         states=rec.get("state"),
@@ -206,6 +214,8 @@ def episode_records(traj: Trajectory) -> list[EpisodeRecord]:
             EpisodeRecord(
                 h=np.asarray(host.h[e, :n]),
                 intervened=np.asarray(host.intervened[e, :n], bool),
+                nonfinite_q=np.asarray(host.nonfinite_q[e, :n], bool),
+                fallback=np.asarray(host.fallback[e, :n], bool),
                 info={k: np.asarray(v[e, :n]) for k, v in host.info.items()},
             )
         )

@@ -20,6 +20,13 @@ At each step the nominal policy proposes ``a_nom``; the learned critic judges it
   the task failed; measured);
 - **gating**: where the env says the filter may not act (``info["filter_may_act"] == 0``,
   Stack Blocks once a grasp is committed) ``a_nom`` passes untouched;
+- **fail closed** on non-finite values: a non-finite ``Q(z, a_nom)`` counts as unsafe (the
+  filter intervenes, also inside the composition, and the step is flagged ``nonfinite_q``);
+  a candidate with a non-finite score or non-finite entries never qualifies; when nothing
+  qualifies the actor mean runs and, if that is not finite either, the *hold* action
+  (:func:`hold_action`: zero motion, pass-through entries from ``a_nom``), flagged
+  ``fallback``. The executed action is always finite; finite inputs give exactly the
+  actions they gave before these checks;
 - **composition of Single filters** (paper Section 4.2): every active Single filter ``k``
   tests ``a_nom`` on its own observation (the GT observation with ``one_hot(k)`` in place of
   the constraint multi-hot); when several trigger, the filter whose ``Q(z_k, a_nom)`` is
@@ -42,6 +49,8 @@ from typing import Any, Literal, Protocol
 import jax
 import jax.numpy as jnp
 from flax import struct
+
+from mjx_hj import validation
 
 Selection = Literal["sampling", "direct"]
 SELECTIONS: tuple[str, ...] = ("sampling", "direct")
@@ -101,24 +110,21 @@ class FilterConfig:
     passthrough: tuple[int, ...] = ()  # action entries always taken from a_nom (e.g. the gripper)
 
     def __post_init__(self) -> None:
+        validation.finite("epsilon", self.epsilon)
         if not self.epsilon > 0:
             raise ValueError(
                 f"epsilon must be > 0 (a margin for learning error), got {self.epsilon}"
             )
         if self.selection not in SELECTIONS:
             raise ValueError(f"unknown selection {self.selection!r}; accepted: {list(SELECTIONS)}")
-        if self.n_actor_samples < 0 or self.n_perturbations < 0:
-            raise ValueError(
-                f"sample counts must be >= 0, got n_actor_samples={self.n_actor_samples}, "
-                f"n_perturbations={self.n_perturbations}"
-            )
+        validation.integer("n_actor_samples", self.n_actor_samples, 0)
+        validation.integer("n_perturbations", self.n_perturbations, 0)
         if self.selection == "sampling" and self.n_actor_samples + self.n_perturbations == 0:
             raise ValueError("sampling selection needs n_actor_samples + n_perturbations > 0")
-        if not all(isinstance(i, int) and i >= 0 for i in self.passthrough):
+        if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in self.passthrough):
             raise TypeError(f"passthrough must hold action indices (ints >= 0), got {self.passthrough!r}")
         object.__setattr__(self, "passthrough", tuple(self.passthrough))
-        if not self.perturbation_std >= 0:
-            raise ValueError(f"perturbation_std must be >= 0, got {self.perturbation_std}")
+        validation.in_range("perturbation_std", self.perturbation_std, 0.0)
 
     @property
     def n_candidates(self) -> int:
@@ -137,26 +143,38 @@ PRESETS: dict[str, FilterConfig] = {
     "stack_blocks_4": FilterConfig(epsilon=0.0005, perturbation_std=0.2),
     "drifting_boat": FilterConfig(epsilon=0.01, perturbation_std=0.3),  # toy env, h in metres
 }
-PRESETS["toy"] = PRESETS["drifting_boat"]  # the learner's label for the toy env
 
 
 def preset(task: str, **overrides: Any) -> FilterConfig:
-    """The filter preset of ``task``, with ``overrides`` (e.g. ``selection="direct"``)."""
-    if task not in PRESETS:
+    """The filter preset of ``task`` (a canonical task name or a registry alias such as
+    ``toy``), with ``overrides`` (e.g. ``selection="direct"``)."""
+    # The registry's alias table (mjx_hj.envs.ALIASES, the same lookup as
+    # mjx_hj.envs.canonical_name); the package's __init__ imports no env module or mujoco.
+    from mjx_hj.envs import ALIASES
+
+    name = ALIASES.get(task, task)
+    if name not in PRESETS:
         raise ValueError(
-            f"no filter preset for task {task!r}; tasks with presets: {sorted(PRESETS)}"
+            f"no filter preset for task {task!r}; tasks with presets: "
+            f"{sorted(PRESETS)} (aliases: {sorted(a for a, n in ALIASES.items() if n in PRESETS)})"
         )
-    return dataclasses.replace(PRESETS[task], **overrides)
+    return dataclasses.replace(PRESETS[name], **overrides)
 
 
 @struct.dataclass
 class FilterOutput:
     """What the filter did at one step (batched under vmap)."""
 
-    action: jax.Array  # the executed action [A]
+    action: jax.Array  # the executed action [A] (always finite)
     intervened: jax.Array  # bool: the filter overrode a_nom
     q_nominal: jax.Array  # Q(z, a_nom) (composition: the lowest over active filters; +inf if none)
     acting_filter: jax.Array  # int32: index of the filter that acted, NO_FILTER (-1) if none
+    # bool: Q(z, a_nom) was not finite (composition: for some active filter), so it counted as
+    # unsafe; set even where gating kept the filter from acting, so evaluations can count it.
+    nonfinite_q: jax.Array
+    # bool: the filter acted but had no qualifying candidate (sampling) or a non-finite actor
+    # mean (direct): it executed the actor mean, or the hold action if that was not finite.
+    fallback: jax.Array
 
 
 def pass_through(action: jax.Array, a_nom: jax.Array, dims: Sequence[int]) -> jax.Array:
@@ -173,6 +191,43 @@ def _may_act(may_act: jax.Array | float, config: FilterConfig) -> jax.Array:
     return jnp.asarray(may_act) > 0.5
 
 
+def _all_finite(x: jax.Array) -> jax.Array:
+    """Whether every entry of the last axis of ``x`` is finite: ``[...]`` bool."""
+    return jnp.all(jnp.isfinite(x), axis=-1)
+
+
+def finite_nominal(a_nom: jax.Array) -> jax.Array:
+    """``a_nom`` with non-finite entries replaced by 0 (zero motion); finite ``a_nom`` unchanged.
+
+    The reference of the safe branch (pass-through entries, deviation): a broken nominal
+    controller must not make the executed action non-finite.
+    """
+    return jnp.where(jnp.isfinite(a_nom), a_nom, jnp.zeros_like(a_nom))
+
+
+def hold_action(a_nom: jax.Array, config: FilterConfig) -> jax.Array:
+    """The last-resort action when the actor mean is not finite: zero motion, with the
+    pass-through entries of (finite) ``a_nom``.
+
+    Zero is "hold still" in every registered task (the Panda tasks' actions are deltas of the
+    end-effector pose, so 0 holds it; the toy boat only drifts), and the pass-through entries
+    keep the gripper where the nominal wants it (opening it drops a carried block). It is
+    finite by construction.
+    """
+    reference = finite_nominal(a_nom)
+    return pass_through(jnp.zeros_like(reference), reference, config.passthrough)
+
+
+def _actor_fallback(
+    critic: SafetyCritic, obs: jax.Array, a_nom: jax.Array, config: FilterConfig
+) -> tuple[jax.Array, jax.Array]:
+    """``(action, finite)``: the actor mean with pass-through entries, or the hold action
+    where the mean has a non-finite entry (``finite`` False)."""
+    mean = pass_through(critic.mean_action(obs).astype(a_nom.dtype), finite_nominal(a_nom), config.passthrough)
+    finite = _all_finite(mean)
+    return jnp.where(finite, mean, hold_action(a_nom, config)), finite
+
+
 def min_deviation_action(
     critic: SafetyCritic, obs: jax.Array, a_nom: jax.Array, key: jax.Array, config: FilterConfig
 ) -> tuple[jax.Array, jax.Array]:
@@ -180,9 +235,11 @@ def min_deviation_action(
 
     Candidates are ``config.n_actor_samples`` actor samples and ``config.n_perturbations``
     draws of ``clip(a_nom + sigma * N(0, I), -1, 1)``; they are scored in one batched critic
-    call. Returns ``(action, found)``: the closest qualifying candidate, or the actor's mean
-    action with ``found = False`` when none qualifies.
+    call. Candidates with a non-finite score or non-finite entries never qualify. Returns
+    ``(action, found)``: the closest qualifying candidate, or with ``found = False`` the
+    actor's mean action (the hold action, :func:`hold_action`, where the mean is not finite).
     """
+    reference = finite_nominal(a_nom)
     key_actor, key_noise = jax.random.split(key)
     parts = []
     if config.n_actor_samples:
@@ -190,25 +247,47 @@ def min_deviation_action(
         parts.append(samples.reshape(config.n_actor_samples, a_nom.shape[-1]))
     if config.n_perturbations:
         noise = jax.random.normal(key_noise, (config.n_perturbations,) + a_nom.shape, a_nom.dtype)
-        parts.append(jnp.clip(a_nom + config.perturbation_std * noise, -1.0, 1.0))
-    candidates = pass_through(jnp.concatenate(parts, axis=0).astype(a_nom.dtype), a_nom, config.passthrough)
+        parts.append(jnp.clip(reference + config.perturbation_std * noise, -1.0, 1.0))
+    candidates = pass_through(jnp.concatenate(parts, axis=0).astype(a_nom.dtype), reference, config.passthrough)
     obs_k = jnp.broadcast_to(obs, (candidates.shape[0],) + obs.shape)
     q = critic.q(obs_k, candidates).reshape(candidates.shape[0])  # one batched call
-    qualifies = q > config.epsilon
-    deviation = jnp.where(qualifies, jnp.sum((candidates - a_nom) ** 2, axis=-1), jnp.inf)
+    # Fail closed: a non-finite score (NaN compares false, but +inf would pass) or a
+    # non-finite candidate never qualifies.
+    qualifies = (q > config.epsilon) & jnp.isfinite(q) & _all_finite(candidates)
+    deviation = jnp.where(qualifies, jnp.sum((candidates - reference) ** 2, axis=-1), jnp.inf)
     best = jnp.argmin(deviation)
     found = jnp.any(qualifies)
-    mean = pass_through(critic.mean_action(obs).astype(a_nom.dtype), a_nom, config.passthrough)
-    return jnp.where(found, candidates[best], mean), found
+    fallback, _ = _actor_fallback(critic, obs, a_nom, config)
+    return jnp.where(found, candidates[best], fallback), found
+
+
+def _safe_action(
+    critic: SafetyCritic, obs: jax.Array, a_nom: jax.Array, key: jax.Array, config: FilterConfig
+) -> tuple[jax.Array, jax.Array]:
+    """``(action, fallback)`` of a triggered filter; ``fallback``: see :class:`FilterOutput`."""
+    if config.selection == "direct":
+        action, mean_finite = _actor_fallback(critic, obs, a_nom, config)
+        return action, ~mean_finite
+    action, found = min_deviation_action(critic, obs, a_nom, key, config)
+    return action, ~found
 
 
 def safe_action(
     critic: SafetyCritic, obs: jax.Array, a_nom: jax.Array, key: jax.Array, config: FilterConfig
 ) -> jax.Array:
-    """The action a triggered filter executes: min-deviation selection or the actor mean."""
-    if config.selection == "direct":
-        return pass_through(critic.mean_action(obs).astype(a_nom.dtype), a_nom, config.passthrough)
-    return min_deviation_action(critic, obs, a_nom, key, config)[0]
+    """The action a triggered filter executes: min-deviation selection or the actor mean
+    (the hold action where the actor mean is not finite). Always finite."""
+    return _safe_action(critic, obs, a_nom, key, config)[0]
+
+
+def _unsafe(q: jax.Array, config: FilterConfig) -> jax.Array:
+    """Fail closed: ``Q < epsilon``, or ``Q`` not finite (NaN compares false with anything)."""
+    return (q < config.epsilon) | ~jnp.isfinite(q)
+
+
+def _passing(a_nom: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(a_nom, False)``, the untriggered branch (non-finite entries of a_nom executed as 0)."""
+    return finite_nominal(a_nom), jnp.zeros((), bool)
 
 
 def filter_action(
@@ -221,19 +300,26 @@ def filter_action(
 ) -> FilterOutput:
     """One filter, one state: ``a_nom`` if ``Q(z, a_nom) >= epsilon`` (or gated), else safe.
 
-    On a single state the safe branch runs only when needed (``lax.cond``); under ``vmap``
-    both branches run and are selected per element.
+    A non-finite ``Q(z, a_nom)`` (or a non-finite ``a_nom``) counts as unsafe. On a single
+    state the safe branch runs only when needed (``lax.cond``); under ``vmap`` both branches
+    run and are selected per element.
     """
     q_nominal = jnp.reshape(critic.q(obs, a_nom), ())
-    intervene = (q_nominal < config.epsilon) & _may_act(may_act, config)
-    action = jax.lax.cond(
+    nonfinite_q = ~jnp.isfinite(q_nominal)
+    intervene = (_unsafe(q_nominal, config) | ~_all_finite(a_nom)) & _may_act(may_act, config)
+    action, fallback = jax.lax.cond(
         intervene,
-        lambda: safe_action(critic, obs, a_nom, key, config),
-        lambda: a_nom,
+        lambda: _safe_action(critic, obs, a_nom, key, config),
+        lambda: _passing(a_nom),
     )
     acting = jnp.where(intervene, 0, NO_FILTER).astype(jnp.int32)
     return FilterOutput(
-        action=action, intervened=intervene, q_nominal=q_nominal, acting_filter=acting
+        action=action,
+        intervened=intervene,
+        q_nominal=q_nominal,
+        acting_filter=acting,
+        nonfinite_q=nonfinite_q,
+        fallback=fallback,
     )
 
 
@@ -269,18 +355,25 @@ def compose_single_filters(
     q = jnp.stack([jnp.reshape(c.q(z, a_nom), ()) for c, z in zip(critics, views)])
     active = code > 0.5
     q_active = jnp.where(active, q, jnp.inf)
-    triggered = active & (q < config.epsilon)
-    intervene = jnp.any(triggered) & _may_act(may_act, config)
-    chosen = jnp.argmin(jnp.where(triggered, q, jnp.inf)).astype(jnp.int32)
+    nonfinite = active & ~jnp.isfinite(q)
+    triggered = active & _unsafe(q, config)
+    intervene = (jnp.any(triggered) | ~_all_finite(a_nom)) & _may_act(may_act, config)
+    # The lowest Q acts; a non-finite Q ranks lowest (nothing is known about that state).
+    rank = jnp.where(triggered, jnp.where(nonfinite, -jnp.inf, q), jnp.inf)
+    chosen = jnp.argmin(rank).astype(jnp.int32)
     branches = [
-        (lambda c=c, z=z: safe_action(c, z, a_nom, key, config)) for c, z in zip(critics, views)
+        (lambda c=c, z=z: _safe_action(c, z, a_nom, key, config)) for c, z in zip(critics, views)
     ]
-    action = jax.lax.cond(intervene, lambda: jax.lax.switch(chosen, branches), lambda: a_nom)
+    action, fallback = jax.lax.cond(
+        intervene, lambda: jax.lax.switch(chosen, branches), lambda: _passing(a_nom)
+    )
     return FilterOutput(
         action=action,
         intervened=intervene,
         q_nominal=jnp.min(q_active),
         acting_filter=jnp.where(intervene, chosen, NO_FILTER).astype(jnp.int32),
+        nonfinite_q=jnp.any(nonfinite),
+        fallback=fallback,
     )
 
 
@@ -386,7 +479,9 @@ __all__ = [
     "compose_single_filters",
     "filter_action",
     "from_trained",
+    "finite_nominal",
     "general_filter",
+    "hold_action",
     "load",  # noqa: F822 (lazy re-export, see __getattr__)
     "min_deviation_action",
     "pass_through",

@@ -5,7 +5,7 @@ import mjx_hj  # noqa: F401
 import numpy as np
 import pytest
 
-from mjx_hj.eval.metrics import EpisodeRecord, compute_metrics, summarize_episode
+from mjx_hj.eval.metrics import EpisodeRecord, compute_metrics, summarize_episode, warnings_for
 
 
 def record(h, intervened=None, **info):
@@ -106,7 +106,10 @@ def test_absent_keys_are_not_applicable():
     )
     assert m.SR is None and m.OC is None
     assert m.CR == 0.0 and m.IR == 0.5
-    assert set(m.as_dict()) == {"SR", "CR", "OC", "IR", "episodes", "blown_up"}
+    assert set(m.as_dict()) == {
+        "SR", "CR", "OC", "IR", "episodes", "blown_up", "nonfinite_q_steps", "fallback_steps"
+    }
+    assert (m.nonfinite_q_steps, m.fallback_steps) == (0, 0)  # records without filter flags
 
 
 def test_metrics_are_fractions():
@@ -130,3 +133,31 @@ def test_record_shapes_are_checked():
         EpisodeRecord(h=np.zeros(3), intervened=np.zeros(2, bool))
     with pytest.raises(ValueError, match="collision"):
         EpisodeRecord(h=np.zeros(3), intervened=np.zeros(3, bool), info={"collision": np.zeros(4)})
+
+
+def test_nonfinite_and_fallback_steps_are_counted_over_every_episode_and_warned_about():
+    def flagged(h, nonfinite, fallback):
+        r = record(h, intervened=np.asarray(nonfinite) | np.asarray(fallback))
+        return EpisodeRecord(
+            h=r.h, intervened=r.intervened, info=r.info,
+            nonfinite_q=np.asarray(nonfinite, bool), fallback=np.asarray(fallback, bool),
+        )
+
+    records = [
+        flagged([1, 1, 1], [1, 1, 0], [0, 1, 1]),
+        flagged([1, np.nan], [1, 0], [0, 0]),  # blown up: out of the averages, still counted
+        flagged([1, 1], [0, 0], [0, 0]),
+    ]
+    assert summarize_episode(records[0]).nonfinite_q_steps == 2
+    assert summarize_episode(records[0]).fallback_steps == 2
+    m = compute_metrics(records)
+    assert (m.episodes, m.blown_up) == (2, 1)
+    assert (m.nonfinite_q_steps, m.fallback_steps) == (3, 2)
+    row = {"filter": "general", "selection": "sampling", **m.as_dict()}
+    (warning,) = warnings_for(row)
+    assert "general / sampling" in warning and "not finite on 3 step(s)" in warning
+    assert "\n" not in warning
+    assert warnings_for({**row, "nonfinite_q_steps": 0}) == []
+    assert warnings_for({"filter": "general", "SR": 1.0}) == []  # older rows without the counts
+    with pytest.raises(ValueError, match="nonfinite_q"):
+        EpisodeRecord(h=np.zeros(3), intervened=np.zeros(3, bool), nonfinite_q=np.zeros(2, bool))
