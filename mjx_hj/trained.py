@@ -11,26 +11,91 @@ observations whose constraint code is ``one_hot(k)``. Take ``.single(k)`` or
 
 On disk (``save`` / :func:`load`): ``params/`` (orbax), ``spec.json``, ``config.json``
 (the training config) and ``vocabulary.json`` side by side.
+
+Integrity: ``save`` records a sha256 of the parameters as stored (:func:`params_sha256`) in
+``spec.json`` (``params_sha256``); ``load`` recomputes it after the restore and refuses a
+mismatch (orbax/TensorStore do not notice flipped bytes: a damaged Safe Grab filter loaded with
+values up to 6e4 and NaNs, and evaluated as perfect), and refuses parameters that are not all
+finite. A spec without the hash (filters saved before it existed) loads with an
+:class:`UnverifiedFilterWarning`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import gc
+import hashlib
 import json
+import numbers
 import os
+import re
+import sys
+import types
+import warnings
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 from flax import struct
 
+from mjx_hj import validation
+from mjx_hj.errors import one_line
 from mjx_hj.hj import OBJECTIVES
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 
 OBS_MODES = ("gt", "vl", "toy")
 KINDS = ("general", "single")
 STORAGE_DTYPES = ("float32", "float16")  # on disk; always float32 in memory
+HASH_SCHEME = b"mjx-hj params sha256 v1\n"  # bump if what params_sha256 covers changes
+_SHA256_HEX = re.compile(r"[0-9a-f]{64}")
+
+
+class UnverifiedFilterWarning(UserWarning):
+    """A filter was loaded whose spec.json records no params hash, so damage goes unnoticed."""
+
+
+def params_sha256(params: Any) -> str:
+    """The sha256 (hex) of a parameter pytree as stored: every leaf in tree-path order, each
+    as its path, dtype and shape followed by its little-endian bytes.
+
+    Hash the arrays in the storage dtype (what ``save`` writes and ``load`` restores), so
+    the value identifies the bytes on disk, independent of how orbax lays them out.
+    """
+    digest = hashlib.sha256(HASH_SCHEME)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+        array = np.ascontiguousarray(jax.device_get(leaf))
+        array = array.astype(array.dtype.newbyteorder("<"), copy=False)
+        header = json.dumps([jax.tree_util.keystr(path), array.dtype.name, list(array.shape)])
+        data = array.tobytes()
+        for chunk in (header.encode(), data):
+            digest.update(len(chunk).to_bytes(8, "little"))
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def nonfinite_leaves(params: Any) -> list[str]:
+    """``"<path>: <n> of <size>"`` for every leaf with non-finite values."""
+    found = []
+    for path, leaf in jax.tree_util.tree_leaves_with_path(params):
+        bad = int(np.size(leaf) - np.count_nonzero(np.isfinite(np.asarray(leaf))))
+        if bad:
+            found.append(f"{jax.tree_util.keystr(path)}: {bad} of {np.size(leaf)}")
+    return found
+
+
+def _count(name: str, value: Any, low: int) -> int:
+    """An integer spec field (numpy integers accepted) ``>= low``, as a Python int."""
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        value = int(value)
+    return validation.integer(name, value, low)
+
+
+def _strings(name: str, value: Any) -> tuple[str, ...]:
+    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise ValueError(f"{name}={value!r} must be a list of strings")
+    return tuple(value)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,8 +115,23 @@ class FilterSpec:
     storage_dtype: str = "float32"
     passthrough_dims: tuple[int, ...] = ()  # action entries the filter takes from a_nom
     objective: str = "avoid"  # the HJ value its critic learned (mjx_hj.hj.OBJECTIVES)
+    # sha256 of the stored params (params_sha256); None: unrecorded (unverified on load). Not
+    # part of equality or the hash: it describes the params, not the static networks, so two
+    # filters of one spec share jit caches.
+    params_sha256: str | None = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self):
+        for name in ("obs_size", "action_size", "hidden_size", "depth", "n_filters"):
+            object.__setattr__(self, name, _count(name, getattr(self, name), 1))
+        for name in ("task", "obs_mode", "kind", "config_json", "storage_dtype", "objective"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"{name}={getattr(self, name)!r} must be a string")
+        if not self.task:
+            raise ValueError("task must be a non-empty string")
+        if self.params_sha256 is not None and not (
+            isinstance(self.params_sha256, str) and _SHA256_HEX.fullmatch(self.params_sha256)
+        ):
+            raise ValueError(f"params_sha256={self.params_sha256!r} must be 64 lowercase hex digits or null")
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
         if self.kind not in KINDS:
@@ -64,16 +144,26 @@ class FilterSpec:
             raise ValueError(
                 f"n_filters={self.n_filters}: a general filter has exactly 1, a single set >= 1"
             )
-        object.__setattr__(self, "vocabulary", tuple(self.vocabulary))
-        object.__setattr__(self, "passthrough_dims", tuple(int(i) for i in self.passthrough_dims))
+        object.__setattr__(self, "vocabulary", _strings("vocabulary", self.vocabulary))
+        if not isinstance(self.passthrough_dims, (list, tuple)):
+            raise ValueError(f"passthrough_dims={self.passthrough_dims!r} must be a list of action indices")
+        dims = tuple(_count("passthrough_dims entry", i, 0) for i in self.passthrough_dims)
+        object.__setattr__(self, "passthrough_dims", dims)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "FilterSpec":
-        names = {f.name for f in dataclasses.fields(cls)}
-        missing = sorted(names - set(values) - {"config_json", "storage_dtype", "passthrough_dims", "objective"})
+        if not isinstance(values, dict):
+            raise ValueError(f"a filter spec is a JSON object, got {type(values).__name__}")
+        fields = dataclasses.fields(cls)
+        names = {f.name for f in fields}
+        optional = {
+            f.name for f in fields
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        }
+        missing = sorted(names - set(values) - optional)
         unknown = sorted(set(values) - names)
         if missing or unknown:
             raise ValueError(f"filter spec has missing fields {missing} / unknown fields {unknown}")
@@ -142,25 +232,28 @@ class TrainedFilter:
         return TrainedFilter(
             jax.tree.map(take, self.actor_params),
             jax.tree.map(take, self.critic_params),
-            dataclasses.replace(self.spec, n_filters=1),
+            # the stack's hash does not describe one member's params
+            dataclasses.replace(self.spec, n_filters=1, params_sha256=None),
         )
 
     def save(self, path: str | os.PathLike) -> None:
         """Write ``params/`` (orbax) with ``spec.json``, ``config.json``, ``vocabulary.json``.
 
-        Parameters are stored in ``spec.storage_dtype`` (float16 halves the files that ship).
+        Parameters are stored in ``spec.storage_dtype`` (float16 halves the files that ship);
+        ``spec.json`` records their :func:`params_sha256`, which :func:`load` checks.
         """
         path = os.path.abspath(os.fspath(path))
         os.makedirs(path, exist_ok=True)
         dtype = jnp.dtype(self.spec.storage_dtype)
         params = jax.tree.map(lambda x: jnp.asarray(x).astype(dtype),
                               {"actor": self.actor_params, "critic": self.critic_params})
+        spec = dataclasses.replace(self.spec, params_sha256=params_sha256(params))
         with ocp.StandardCheckpointer() as checkpointer:
             checkpointer.save(os.path.join(path, "params"), params, force=True)
             checkpointer.wait_until_finished()
         _write(os.path.join(path, "config.json"), self.spec.config_json)
         _write(os.path.join(path, "vocabulary.json"), json.dumps(list(self.spec.vocabulary)))
-        _write(os.path.join(path, "spec.json"), self.spec.to_json())  # last: marks completeness
+        _write(os.path.join(path, "spec.json"), spec.to_json())  # last: marks completeness
 
 
 def _write(path: str, text: str) -> None:
@@ -199,21 +292,14 @@ def load(path: str | os.PathLike, **expected: Any) -> TrainedFilter:
     """Load a filter written by :meth:`TrainedFilter.save`.
 
     Keyword arguments name spec fields the caller requires (``load(p, task="safe_grab",
-    obs_mode="gt")``). Raises ``FileNotFoundError`` for a missing directory and
-    ``ValueError`` naming the problem for partial or corrupt files, for parameters that
-    do not match the stored spec, and for spec fields that differ from ``expected``.
+    obs_mode="gt")``). Raises ``FileNotFoundError`` for a missing directory,
+    ``NotADirectoryError`` for a path that is a file, and a one-line ``ValueError`` naming the
+    problem for partial or corrupt files, for parameters that do not match the stored spec or
+    their recorded hash or are not all finite, and for spec fields that differ from
+    ``expected``. A spec without a hash loads with an :class:`UnverifiedFilterWarning`.
     """
     path = os.path.abspath(os.fspath(path))
-    if not os.path.isdir(path):
-        raise FileNotFoundError(f"no trained filter at {path} (directory missing)")
-    missing = [n for n in ("spec.json", "params") if not os.path.exists(os.path.join(path, n))]
-    if missing:
-        raise ValueError(f"trained filter at {path} is incomplete: {missing} missing")
-    try:
-        with open(os.path.join(path, "spec.json")) as f:
-            spec = FilterSpec.from_dict(json.load(f))
-    except (json.JSONDecodeError, TypeError, ValueError) as err:
-        raise ValueError(f"trained filter at {path}: spec.json is corrupt ({err})") from None
+    spec = read_spec(path)
     unknown = sorted(set(expected) - {f.name for f in dataclasses.fields(FilterSpec)})
     if unknown:
         raise ValueError(f"load(): unknown spec fields {unknown}")
@@ -224,13 +310,44 @@ def load(path: str | os.PathLike, **expected: Any) -> TrainedFilter:
     ]
     if differ:
         raise ValueError(f"trained filter at {path} does not match: " + "; ".join(differ))
+    params = read_stored_params(path, spec)
+    _verify(path, spec, params)
+    params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
+    return TrainedFilter(params["actor"], params["critic"], spec)
+
+
+def read_spec(path: str | os.PathLike) -> FilterSpec:
+    """The :class:`FilterSpec` in ``path/spec.json``, after checking ``path`` is a complete
+    filter directory (the errors of :func:`load`)."""
+    path = os.path.abspath(os.fspath(path))
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise NotADirectoryError(
+            f"{path} is a file, not a trained filter: give the directory that holds spec.json and params/"
+        )
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"no trained filter at {path} (directory missing)")
+    missing = [n for n in ("spec.json", "params") if not os.path.exists(os.path.join(path, n))]
+    if missing:
+        raise ValueError(f"trained filter at {path} is incomplete: {missing} missing")
+    try:
+        with open(os.path.join(path, "spec.json"), encoding="utf-8") as f:
+            return FilterSpec.from_dict(json.load(f))
+    except (TypeError, ValueError) as err:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise ValueError(f"trained filter at {path}: spec.json is corrupt ({one_line(err)})") from None
+
+
+def read_stored_params(path: str | os.PathLike, spec: FilterSpec) -> dict[str, Any]:
+    """The ``{"actor", "critic"}`` parameters in ``path/params`` exactly as stored (in
+    ``spec.storage_dtype``), checked against the shapes ``spec`` implies but *not* verified
+    against the recorded hash (:func:`load` does that)."""
+    path = os.path.abspath(os.fspath(path))
     target = abstract_params(spec)
     params_dir = os.path.join(path, "params")
     with ocp.StandardCheckpointer() as checkpointer:
         try:
             stored = checkpointer.metadata(params_dir).item_metadata
         except Exception as err:  # orbax raises several types for damaged checkpoints
-            raise ValueError(f"trained filter at {path}: params are corrupt ({err})") from None
+            raise ValueError(f"trained filter at {path}: params are corrupt ({_storage_error(err)})") from None
         if stored is None:
             raise ValueError(f"trained filter at {path}: params are corrupt (no readable metadata)")
         stored = stored.tree
@@ -246,8 +363,61 @@ def load(path: str | os.PathLike, **expected: Any) -> TrainedFilter:
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         target = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=device), target)
         try:
-            params = checkpointer.restore(params_dir, target)
+            return checkpointer.restore(params_dir, target)
         except Exception as err:
-            raise ValueError(f"trained filter at {path}: params are corrupt ({err})") from None
-    params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
-    return TrainedFilter(params["actor"], params["critic"], spec)
+            message = _storage_error(err)
+            _drop_failed_reads()
+            raise ValueError(f"trained filter at {path}: params are corrupt ({message})") from None
+
+
+def _storage_error(err: BaseException) -> str:
+    """One line for an orbax/TensorStore read error: its root cause (``raise ... from``; it
+    names the array and what failed, e.g. "ZSTD_decompressStream() failed: Data corruption
+    detected"), without the TensorStore spec dump that follows the first line."""
+    while err.__cause__ is not None:
+        err = err.__cause__
+    return one_line(err).split(" See full TensorStore details")[0]
+
+
+def _drop_failed_reads() -> None:
+    """Collect the reads a failed orbax restore leaves behind, without their tracebacks.
+
+    The sibling array reads of a failed restore are coroutines that raise the same TensorStore
+    error when finalised; Python prints each as "Exception ignored in: <coroutine ...>" with a
+    60-line dump, after the one-line error. Collect them now with those reports dropped
+    (anything else still reaches the previous hook).
+    """
+    previous = sys.unraisablehook
+
+    def hook(report: Any) -> None:
+        if not isinstance(report.object, types.CoroutineType):
+            previous(report)
+
+    sys.unraisablehook = hook
+    try:
+        gc.collect()
+    finally:
+        sys.unraisablehook = previous
+
+
+def _verify(path: str, spec: FilterSpec, params: Any) -> None:
+    """Refuse restored params (storage dtype) that differ from their recorded hash or are
+    not all finite; warn where no hash is recorded."""
+    if spec.params_sha256 is None:
+        warnings.warn(
+            f"trained filter at {path}: spec.json records no params_sha256, so damaged params "
+            "would go unnoticed (unverified); re-save the filter to record one",
+            UnverifiedFilterWarning,
+            stacklevel=3,
+        )
+    elif params_sha256(params) != spec.params_sha256:
+        raise ValueError(
+            f"trained filter at {path}: params do not match their recorded hash: the file is "
+            "damaged; re-train or re-copy the filter"
+        )
+    bad = nonfinite_leaves(params)
+    if bad:
+        raise ValueError(
+            f"trained filter at {path}: params are not all finite ({'; '.join(bad[:4])}); "
+            "the filter is unusable (its training diverged): re-train it"
+        )

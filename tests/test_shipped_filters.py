@@ -3,11 +3,15 @@
 import mjx_hj  # noqa: F401
 
 import json
+import subprocess
+import sys
+import warnings
 from pathlib import Path
 
 import pytest
 
 from mjx_hj import filter as safety
+from mjx_hj import trained
 from mjx_hj.envs import make
 from mjx_hj.train.config import TrainConfig
 
@@ -27,9 +31,12 @@ def test_shipped_filter_loads_and_matches_the_task(task, kind):
     # (The shipped filters were saved on a GPU: loading them here is also the regression test
     # for restoring onto this process's device, mjx_hj.trained.load.)
     path = CHECKPOINTS / task / kind
-    trained = safety.load(str(path))
+    with warnings.catch_warnings():  # the params match the hash recorded in spec.json
+        warnings.simplefilter("error", trained.UnverifiedFilterWarning)
+        loaded = safety.load(str(path))
     env = make(task)
-    spec = trained.spec
+    spec = loaded.spec
+    assert spec.params_sha256 is not None
     assert (spec.task, spec.kind, spec.obs_mode) == (task, kind, "gt")
     assert spec.obs_size == env.observation_size and spec.action_size == env.action_size
     assert tuple(spec.vocabulary) == tuple(env.vocabulary)
@@ -88,3 +95,12 @@ def test_shipped_stack_blocks_filter_grasps_the_target_where_the_nominal_grasps_
     filtered = first_grasps(rollout(env, policy, keys, steps=100))
     assert nominal == [False] * 4, nominal
     assert sum(g is True for g in filtered) >= 3 and False not in filtered, filtered
+
+
+def test_every_shipped_filter_records_its_params_hash():
+    """scripts/hash_shipped_filters.py --check: each spec.json's hash matches the stored params
+    (what the script wrote; it never rewrites the params files)."""
+    script = Path(__file__).resolve().parents[1] / "scripts" / "hash_shipped_filters.py"
+    done = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.count(": verified") == len(SHIPPED), done.stdout
