@@ -72,6 +72,23 @@ def test_a_nan_critic_intervenes_on_every_step_with_a_finite_flagged_action(sele
     assert bool(out.fallback.all()) == (selection == "sampling")
 
 
+def test_finite_critics_are_never_flagged_non_finite_and_fallback_means_no_candidate_qualified():
+    def ball_q(obs, a):  # safe ball of radius obs[3] around obs[:3]
+        return obs[..., 3] ** 2 - jnp.sum((a - obs[..., :3]) ** 2, axis=-1)
+
+    critic = F.FunctionCritic(ball_q, fixed_mean, grid_samples)
+    obs, a_nom, keys = batch(32, seed=1)
+    obs = obs.at[:, 3].set(jnp.abs(obs[:, 3]) * 0.6)
+    out = jax.vmap(lambda o, a, k: F.filter_action(critic, o, a, k, CONFIG))(obs, a_nom, keys)
+    assert not bool(out.nonfinite_q.any())
+    assert 0 < int(out.intervened.sum()) < 32
+    assert not bool((out.fallback & ~out.intervened).any())
+    assert 0 < int(out.fallback.sum()) < int(out.intervened.sum())
+    chose = out.intervened & ~out.fallback  # a qualifying candidate was found
+    assert bool(jnp.all(ball_q(obs, out.action)[chose] > EPS))
+    np.testing.assert_array_equal(out.action[out.fallback], fixed_mean(obs)[out.fallback])
+
+
 @pytest.mark.parametrize("selection", F.SELECTIONS)
 def test_a_non_finite_actor_mean_falls_back_to_the_hold_action(selection):
     """Zero motion, with the pass-through entry (the gripper) taken from a_nom."""
