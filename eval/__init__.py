@@ -5,7 +5,12 @@
 - :mod:`mjx_hj.eval.metrics`: SR, CR, OC and IR exactly as the paper defines them;
 - :mod:`mjx_hj.eval.report`: ``results.json`` and its schema, the paper's figures beside
   ours (Tables 1, 4, 5), plots of h over time;
-- :mod:`mjx_hj.eval.cli`: ``mjx-hj eval``, ``mjx-hj report``, ``mjx-hj bench filter``.
+- :mod:`mjx_hj.eval.protocols`: the evaluation protocols as library functions (main scenes,
+  constraint satisfaction), results assembly and run directories: what ``mjx-hj eval``, the
+  demo and sweeps call;
+- :mod:`mjx_hj.eval.latency`: filter latency at batch 1 (paper Table 4);
+- :mod:`mjx_hj.eval.cli`: ``mjx-hj eval``, ``mjx-hj report``, ``mjx-hj bench filter`` (parsing
+  and printing only).
 
     from mjx_hj.eval import FilteredPolicy, NominalPolicy, evaluate
     result = evaluate(env, FilteredPolicy(env, safety_filter), seed=7, scenes=50)

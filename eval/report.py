@@ -17,17 +17,15 @@ from its LaTeX (shared/seeds/000_eb296906ad559a31.txt) and stored as fractions
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 import os
-import platform
-
-from mjx_hj.hardware import cpu_model
 from pathlib import Path
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+
+from mjx_hj.hardware import hardware_info, package_versions
 
 METRICS = ("SR", "CR", "OC", "IR")
 PAPER_TASKS = ("safe_grab", "safe_wipe", "stack_blocks_3", "stack_blocks_4")
@@ -256,47 +254,7 @@ def validate_results(results: Mapping[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------------------
-# provenance
-
-
-def package_versions() -> dict[str, str]:
-    """Versions of the packages the numbers depend on (those installed)."""
-    out = {}
-    for name in (
-        "mjx-hj",
-        "jax",
-        "jaxlib",
-        "mujoco",
-        "mujoco-mjx",
-        "flax",
-        "optax",
-        "numpy",
-        "orbax-checkpoint",
-        "brax",
-    ):
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            continue
-    return out
-
-
-
-
-def hardware_info() -> dict[str, Any]:
-    """The machine and jax backend a measurement ran on."""
-    import jax
-
-    devices = jax.devices()
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "backend": jax.default_backend(),
-        "devices": [getattr(d, "device_kind", str(d)) for d in devices],
-        "device_count": len(devices),
-    }
+# provenance: versions and hardware come from mjx_hj.hardware (imported above)
 
 
 def build_results(

@@ -24,7 +24,7 @@ from mjx_hj import filter as F
 from mjx_hj.cli import main
 from mjx_hj.envs.toy import DriftingBoat
 from mjx_hj.eval import report
-from mjx_hj.eval.cli import check_checkpoint, constraint_code
+from mjx_hj.eval.protocols import check_checkpoint, constraint_code
 from mjx_hj.eval.rollout import FilteredPolicy, NominalPolicy, evaluate, rollout, scene_keys
 
 SCENES = 24
@@ -307,7 +307,7 @@ def test_cli_bad_input_names_the_problem(tmp_path, capsys):
         assert main(["eval", "--task", "drifting_boat", *argv, "--out", str(tmp_path / "x")]) == 2
         return capsys.readouterr().err
 
-    assert "--scenes must be >= 1, got 0" in error_of("--filter", "nominal", "--scenes", "0")
+    assert "--scenes=0 is outside the accepted range [1, inf)" in error_of("--filter", "nominal", "--scenes", "0")
     assert "--video-scenes [5] are outside" in error_of(
         "--filter", "nominal", "--scenes", "3", "--video-scenes", "5"
     )

@@ -3,11 +3,14 @@
 A variant may change the discount schedule, the seed and any scalar hyperparameter
 (:data:`mjx_hj.train.config.SWEEPABLE`); everything that fixes shapes is shared. Each
 variant is a population member (:mod:`mjx_hj.train.loop`), so variant ``k`` of a sweep
-equals the same config trained alone. After training, every variant's filter runs the
-same fixed episodes with *direct switching* (nominal action where ``Q(z, a_nom) >=
-filter_threshold``, else the actor mean) beside the unfiltered nominal, a quick check
-for comparing variants; the paper's evaluation protocols live in ``mjx_hj.eval``. The
-comparison table goes to ``sweep.md`` and ``sweep.json`` in ``out_dir``.
+equals the same config trained alone. After training, every variant's filter is evaluated
+as it would be deployed: :func:`deployed_filter` (the task's preset with *direct switching*,
+the paper's "Actor": nominal action where ``Q(z, a_nom) >= epsilon``, else the actor mean,
+with the pass-through dimensions, e.g. Safe Grab's gripper, always the nominal's) runs the
+fixed scenes of ``mjx_hj.eval`` through its protocol library, beside the unfiltered nominal.
+The members run one after another through one compiled rollout (they share a spec). The
+comparison table goes to ``sweep.md`` and ``sweep.json`` in ``out_dir``; a row whose numbers
+are not finite is flagged (``nonfinite``) and warned about on stderr.
 """
 
 from __future__ import annotations
@@ -15,18 +18,26 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import math
 import os
+import sys
 from typing import Any, Sequence
 
 import jax
-import jax.numpy as jnp
+import numpy as np
 
+from mjx_hj import filter as safety
+from mjx_hj import validation
 from mjx_hj.envs.base import Env
+from mjx_hj.eval import protocols
+from mjx_hj.eval.rollout import EVAL_SEED
+from mjx_hj.filter import SafetyFilter
 from mjx_hj.train.config import SWEEPABLE, TrainConfig
 from mjx_hj.train.loop import Population, filter_spec, run
 from mjx_hj.trained import TrainedFilter
 
 LEARNING_COLUMNS = ("critic_loss", "actor_loss", "alpha", "gamma", "v_negative_fraction")
+FAIL_CLOSED_COUNTS = ("nonfinite_q_steps", "fallback_steps")  # filter counts the metrics may carry
 
 
 def parse_value(base: TrainConfig, field: str, text: str) -> Any:
@@ -56,48 +67,44 @@ def label(config: TrainConfig, base: TrainConfig) -> str:
     return ", ".join(f"{name}={getattr(config, name)}" for name in differ) or "base"
 
 
-def direct_switching_rollouts(env: Env, trained: TrainedFilter, key: jax.Array, episodes: int) -> dict[str, jax.Array]:
-    """Fixed episodes (one per key) under the nominal alone and under direct switching.
+def deployed_filter(trained: TrainedFilter) -> SafetyFilter:
+    """The filter a sweep member would deploy as the paper's Actor: the task's preset with
+    direct switching, and the pass-through dimensions the member was trained with."""
+    return safety.from_trained(trained, protocols.filter_config(trained.spec.task, "direct"))
 
-    Returns failure rates (an episode fails if ``h < 0`` at any step before it ends),
-    the filter's intervention rate, and the mean final ``task_score`` where the env has one.
-    """
-    threshold = json.loads(trained.spec.config_json).get("filter_threshold", 0.0)
-    keys = jax.random.split(key, episodes)
 
-    def rollout(filtered: bool):
-        def step(carry, _):
-            state, alive, failed, interventions, score = carry
-            nominal = jax.vmap(env.nominal_action)(state)
-            action = nominal
-            intervene = jnp.zeros_like(alive)
-            if filtered:
-                may_act = state.info.get("filter_may_act", jnp.ones_like(state.h)) > 0.5
-                intervene = (trained.q(state.obs, nominal) < threshold) & may_act
-                action = jnp.where(intervene[:, None], trained.mean_action(state.obs), nominal)
-            nxt = jax.vmap(env.step)(state, action)
-            failed = failed | (alive & ((state.h < 0) | (nxt.h < 0)))
-            interventions = interventions + (alive & intervene)
-            score = jnp.where(alive, nxt.info.get("task_score", jnp.zeros_like(nxt.h)), score)
-            alive = alive & (nxt.done < 0.5)
-            return (nxt, alive, failed, interventions, score), alive
+def evaluate_variant(env: Env, trained: TrainedFilter, *, seed: int, episodes: int) -> dict[str, Any]:
+    """One member's deployed filter on the fixed scenes ``scene_keys(seed, episodes)`` of
+    :mod:`mjx_hj.eval`: its failure rate, task score (SR) and intervention rate (IR)."""
+    evaluation = protocols.evaluate_protocol(env, deployed_filter(trained), scenes=episodes, seed=seed)
+    return evaluation_columns(evaluation, "filtered")
 
-        state = jax.vmap(env.reset)(keys)
-        zeros = jnp.zeros((episodes,), bool)
-        init = (state, ~zeros, zeros, jnp.zeros((episodes,)), jnp.zeros((episodes,)))
-        (_, _, failed, interventions, score), alive = jax.lax.scan(step, init, None, env.episode_length)
-        steps = 1.0 + jnp.sum(alive, axis=0)
-        return jnp.mean(failed), jnp.mean(interventions / steps), jnp.mean(score)
 
-    nominal_failure, _, nominal_score = rollout(False)
-    failure, intervention, score = rollout(True)
-    return {
-        "nominal_failure_rate": nominal_failure,
-        "filtered_failure_rate": failure,
-        "intervention_rate": intervention,
-        "nominal_task_score": nominal_score,
-        "filtered_task_score": score,
+def evaluation_columns(evaluation: protocols.ProtocolResult, prefix: str) -> dict[str, Any]:
+    """``<prefix>_failure_rate`` (episodes with ``h < 0`` at reset or at any of their steps),
+    ``<prefix>_task_score`` (SR; ``None`` where the env scores no task) and, for a filter, its
+    ``intervention_rate`` (IR) and the metrics' fail-closed counts."""
+    traj = jax.device_get(evaluation.result.trajectory)
+    valid = np.asarray(traj.valid, bool)
+    failed = ~(np.asarray(traj.initial_h) >= 0) | np.any(valid & ~(np.asarray(traj.h) >= 0), axis=1)
+    metrics = evaluation.metrics
+    columns: dict[str, Any] = {
+        f"{prefix}_failure_rate": float(np.mean(failed)),
+        f"{prefix}_task_score": metrics["SR"],
     }
+    if metrics["IR"] is not None:
+        columns["intervention_rate"] = metrics["IR"]
+        columns.update({name: metrics[name] for name in FAIL_CLOSED_COUNTS if name in metrics})
+    return columns
+
+
+def nonfinite_columns(row: dict[str, Any]) -> list[str]:
+    """The columns of a sweep row that make it untrustworthy: non-finite numbers, or steps at
+    which the critic was non-finite."""
+    bad = [name for name, value in row.items() if isinstance(value, float) and not math.isfinite(value)]
+    if row.get("nonfinite_q_steps", 0):
+        bad.append("nonfinite_q_steps")
+    return bad
 
 
 def sweep(
@@ -109,25 +116,38 @@ def sweep(
     resume: bool = False,
     progress: bool = True,
     eval_episodes: int = 256,
-    eval_seed: int = 7,
+    eval_seed: int = EVAL_SEED,
 ) -> list[dict[str, Any]]:
-    """Train ``configs`` together; return (and write to ``out_dir``) one row per variant."""
+    """Train ``configs`` together; return (and write to ``out_dir``) one row per variant.
+
+    Each row has the variant's last learning numbers, the nominal's and its deployed filter's
+    failure rate and task score on the same fixed scenes, its intervention rate, and
+    ``nonfinite`` (true, with a warning on stderr, when any of these is not finite).
+    """
+    validation.integer("--eval-episodes", eval_episodes, 1)
+    validation.seed("eval_seed", eval_seed)
     population = Population(tuple(configs))
     result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, label="sweep")
+    # One spec for every member: the filter's shapes and task are shared, so the evaluation
+    # compiles once and each member's parameters are its arguments.
     spec = filter_spec(env, base, 1)
     params = jax.device_get((result.state.training.actor_params, result.state.training.critic_params))
-    key = jax.random.PRNGKey(eval_seed)
-    evaluate = jax.jit(jax.vmap(
-        lambda a, c: direct_switching_rollouts(env, TrainedFilter(a, c, spec), key, eval_episodes)
-    ))
-    evaluation = jax.device_get(evaluate(*params))
+    nominal = evaluation_columns(
+        protocols.evaluate_protocol(env, None, scenes=eval_episodes, seed=eval_seed), "nominal"
+    )
     last = result.history[-1]["metrics"] if result.history else {}
     wall = sum(h["wall_s"] for h in result.history)
     rows = []
     for k, config in enumerate(configs):
-        row = {"variant": k, "label": label(config, base)}
+        actor, critic = jax.tree.map(lambda x, k=k: x[k], params)
+        row: dict[str, Any] = {"variant": k, "label": label(config, base)}
         row.update({name: float(last[name][k]) for name in LEARNING_COLUMNS if name in last})
-        row.update({name: float(values[k]) for name, values in evaluation.items()})
+        row.update(nominal)
+        row.update(evaluate_variant(env, TrainedFilter(actor, critic, spec), seed=eval_seed, episodes=eval_episodes))
+        bad = nonfinite_columns(row)
+        row["nonfinite"] = bool(bad)
+        if bad:
+            print(f"warning: sweep variant {k} ({row['label']}): not finite: {', '.join(bad)}", file=sys.stderr)
         rows.append(row)
     if out_dir is not None and jax.process_index() == 0:
         for k, config in enumerate(configs):
@@ -135,7 +155,8 @@ def sweep(
             TrainedFilter(actor, critic, filter_spec(env, config, 1)).save(
                 os.path.join(os.fspath(out_dir), "filters", f"variant_{k}")
             )
-        write_table(rows, out_dir, {"variants": len(configs), "train_wall_s": wall, "base": json.loads(base.to_json())})
+        meta = {"variants": len(configs), "train_wall_s": wall, "eval_seed": eval_seed, "eval_episodes": eval_episodes}
+        write_table(rows, out_dir, {**meta, "base": json.loads(base.to_json())})
     return rows
 
 
@@ -143,19 +164,30 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     columns = list(rows[0])
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
-        cells = [f"{row[c]:.4g}" if isinstance(row[c], float) else str(row[c]) for c in columns]
+        cells = [_cell(row[c]) for c in columns]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
+def _cell(value: Any) -> str:
+    if value is None:
+        return "--"
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
 def write_table(rows: list[dict[str, Any]], out_dir: str | os.PathLike, meta: dict[str, Any]) -> None:
     os.makedirs(out_dir, exist_ok=True)
+    # Non-finite numbers are written as null (valid JSON); the row's ``nonfinite`` says so.
+    finite_rows = [{k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in row.items()} for row in rows]
     with open(os.path.join(out_dir, "sweep.json"), "w") as f:
-        json.dump({**meta, "rows": rows}, f, indent=1)
+        json.dump({**meta, "rows": finite_rows}, f, indent=1, allow_nan=False)
     header = (
         f"# Sweep of {meta['variants']} variants (one program, {meta['train_wall_s']:.1f} s of training)\n\n"
-        "Failure and intervention rates: the same fixed episodes under the nominal alone and "
-        "under each filter with direct switching.\n\n"
+        "Failure and intervention rates and task scores (SR): the same fixed scenes (seed "
+        f"{meta['eval_seed']}, {meta['eval_episodes']} episodes) under the nominal alone and under each "
+        "variant's deployed filter (the task preset with direct switching: nominal where "
+        "Q(z, a_nom) >= epsilon, else the actor mean, pass-through dimensions from the nominal). "
+        "`nonfinite`: a learning or evaluation number is not finite (do not trust the row).\n\n"
     )
     with open(os.path.join(out_dir, "sweep.md"), "w") as f:
         f.write(header + markdown(rows) + "\n")

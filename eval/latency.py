@@ -1,0 +1,148 @@
+"""Filter latency at batch 1 (paper Table 4's rows), timed with ``mjx_hj.hardware`` on randomly initialised GT-size networks.
+
+The networks are the real deployable ones (``mjx_hj.trained.TrainedFilter``: actor and twin
+critics) with fresh parameters, so no checkpoint is needed; the filter calls are the runtime
+filter of ``mjx_hj.filter``. ``mjx-hj bench filter`` prints :func:`table` or the JSON of
+:func:`bench_filter`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import mjx_hj  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjx_hj import filter as safety
+from mjx_hj import hardware, validation
+from mjx_hj.envs import make
+from mjx_hj.eval.report import PAPER_LATENCY_MS
+from mjx_hj.trained import FilterSpec, TrainedFilter, init_params
+
+
+@dataclasses.dataclass(frozen=True)
+class LatencyConfig:
+    """What ``bench filter`` times: network shapes, candidate count and timed calls per row."""
+
+    task: str = "drifting_boat"  # the env whose nominal controller is timed
+    steps: int = 100
+    obs_size: int = 50
+    action_size: int = 7
+    hidden: int = 512
+    depth: int = 4
+    candidates: int = 200  # min-deviation selection: half actor samples, half perturbations
+
+    def __post_init__(self) -> None:
+        validation.integer("--steps", self.steps, 1)
+        validation.integer("--obs-size", self.obs_size, 1)
+        validation.integer("--action-size", self.action_size, 1)
+        validation.integer("--hidden", self.hidden, 1)
+        validation.integer("--depth", self.depth, 1)
+        validation.integer("--candidates", self.candidates, 1)
+
+
+def random_trained_filter(
+    obs_size: int, action_size: int, hidden: int = 512, depth: int = 4, seed: int = 0
+) -> TrainedFilter:
+    """A ``TrainedFilter`` (the deployable networks) with freshly initialised weights."""
+    spec = FilterSpec(
+        obs_size=obs_size,
+        action_size=action_size,
+        hidden_size=hidden,
+        depth=depth,
+        task="bench",
+        obs_mode="gt",
+        kind="general",
+        n_filters=1,
+        vocabulary=("bench",),
+    )
+    actor, critic = init_params(spec, jax.random.PRNGKey(seed))
+    return TrainedFilter(actor, critic, spec)
+
+
+def bench_filter(config: LatencyConfig) -> dict[str, Any]:
+    """Latency at batch 1 (mean, std, median over ``config.steps`` synchronised calls) of Table 4's rows."""
+    key = jax.random.PRNGKey(0)
+    net = random_trained_filter(config.obs_size, config.action_size, config.hidden, config.depth)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (config.obs_size,))
+    a_nom = jnp.zeros((config.action_size,))
+    n_actor = config.candidates // 2
+    unsafe = 1e9  # epsilon above any Q: a_nom is unsafe and every candidate is scored
+    direct = safety.FilterConfig(epsilon=unsafe, selection="direct")
+    sampling = safety.FilterConfig(
+        epsilon=unsafe, selection="sampling", n_actor_samples=n_actor, n_perturbations=config.candidates - n_actor
+    )
+    env = make(config.task)
+    state = jax.jit(env.reset)(jax.random.PRNGKey(2))
+    rows_spec = [
+        ("encoding", None, "0 for GT: the observation is the state"),
+        ("critic", (jax.jit(lambda n, o, a: n.q(o, a)), (net, obs, a_nom)), "Q(z, a), twin min"),
+        ("actor", (jax.jit(lambda n, o: n.mean_action(o)), (net, obs)), "actor mean action"),
+        (
+            "direct_switching",
+            (jax.jit(lambda n, o, a, k: safety.filter_action(n, o, a, k, direct)), (net, obs, a_nom, key)),
+            "a_nom unsafe -> actor mean",
+        ),
+        (
+            "min_deviation_selection",
+            (jax.jit(lambda n, o, a, k: safety.filter_action(n, o, a, k, sampling)), (net, obs, a_nom, key)),
+            f"a_nom unsafe -> {n_actor} actor + {config.candidates - n_actor} perturbed candidates",
+        ),
+        (
+            "filter_when_passing",
+            (jax.jit(lambda n, o, a, k: safety.filter_action(n, o, a, k, sampling, 0.0)), (net, obs, a_nom, key)),
+            "a_nom passes (here: gated): one critic call, lax.cond skips the selection",
+        ),
+        ("nominal", (jax.jit(env.nominal_action), (state,)), f"{config.task} scripted controller"),
+    ]
+    rows = []
+    for name, call, note in rows_spec:
+        times = [0.0] if call is None else hardware.time_calls_ms(call[0], call[1], config.steps)
+        paper = PAPER_LATENCY_MS.get(name, {}).get("safe_grab")
+        rows.append(
+            {
+                "component": name,
+                "mean_ms": round(float(np.mean(times)), 4),
+                "std_ms": round(float(np.std(times)), 4),
+                "median_ms": round(float(np.median(times)), 4),
+                "paper_ms_safe_grab": None if paper is None else list(paper),
+                "note": note,
+            }
+        )
+    return {
+        "rows": rows,
+        "batch": 1,
+        "steps": config.steps,
+        "networks": {
+            "obs_size": config.obs_size,
+            "action_size": config.action_size,
+            "hidden": config.hidden,
+            "depth": config.depth,
+            "candidates": config.candidates,
+        },
+        "hardware": hardware.hardware_info(),
+        "versions": hardware.package_versions(),
+    }
+
+
+def table(result: dict[str, Any]) -> str:
+    """The result as printed text: a header, the hardware line and a Markdown table beside the paper."""
+    net = result["networks"]
+    lines = [
+        f"bench filter: batch 1, {result['steps']} steps, {net['depth']}x{net['hidden']} MLPs, "
+        f"obs {net['obs_size']}, action {net['action_size']}",
+        f"{hardware.describe(result['hardware'])}; {result['hardware']['platform']}",
+        f"| {'component':<24} | {'ours, mean +- std (ms)':>22} | {'median':>8} | {'paper VL, Safe Grab (ms)':>24} |",
+        f"|{'-' * 26}|{'-' * 24}|{'-' * 10}|{'-' * 26}|",
+    ]
+    for r in result["rows"]:
+        paper = r["paper_ms_safe_grab"]
+        paper_text = "--" if paper is None else f"{paper[0]:.2f} +- {paper[1]:.2f}"
+        lines.append(
+            f"| {r['component']:<24} | {r['mean_ms']:>12.3f} +- {r['std_ms']:<6.3f} "
+            f"| {r['median_ms']:>8.3f} | {paper_text:>24} |"
+        )
+    return "\n".join(lines)
