@@ -51,8 +51,8 @@ def run_demo(args: argparse.Namespace) -> int:
         raise FileNotFoundError(
             f"no filter at {ckpt}: train one with `mjx-hj train --task {TASK} --out DIR` and pass --ckpt DIR/filter"
         )
-    env = make(TASK)
     trained = safety.load(str(ckpt))  # corrupt checkpoints raise a one-line error (the hub prints it)
+    env = make(TASK)
     protocols.check_checkpoint(trained.spec, TASK, "gt", trained.spec.kind, env, f"--ckpt {str(ckpt)!r}")
     if args.video:
         protocols.require_renderer()

@@ -107,6 +107,15 @@ def nonfinite_columns(row: dict[str, Any]) -> list[str]:
     return bad
 
 
+def flag_nonfinite(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with ``nonfinite`` set; prints a warning line on stderr when it is true."""
+    bad = nonfinite_columns(row)
+    row["nonfinite"] = bool(bad)
+    if bad:
+        print(f"warning: sweep variant {row['variant']} ({row['label']}): not finite: {', '.join(bad)}", file=sys.stderr)
+    return row
+
+
 def sweep(
     env: Env,
     base: TrainConfig,
@@ -144,11 +153,7 @@ def sweep(
         row.update({name: float(last[name][k]) for name in LEARNING_COLUMNS if name in last})
         row.update(nominal)
         row.update(evaluate_variant(env, TrainedFilter(actor, critic, spec), seed=eval_seed, episodes=eval_episodes))
-        bad = nonfinite_columns(row)
-        row["nonfinite"] = bool(bad)
-        if bad:
-            print(f"warning: sweep variant {k} ({row['label']}): not finite: {', '.join(bad)}", file=sys.stderr)
-        rows.append(row)
+        rows.append(flag_nonfinite(row))
     if out_dir is not None and jax.process_index() == 0:
         for k, config in enumerate(configs):
             actor, critic = jax.tree.map(lambda x, k=k: x[k], params)
