@@ -25,6 +25,9 @@ class Task:
     env_class: str
     config_function: str = "default_config"
     panda: bool = True  # an MJX Panda task (the paper's); False for the toy env
+    # The mjx_hj.trained.OBS_MODES entry of the env's own observation: "gt" (privileged state
+    # and constraint multi-hot) for the Panda tasks, "toy" for the toy env's state.
+    native_obs_mode: str = "gt"
 
     def load(self) -> tuple[type, Callable[[], Any]]:
         """(env class, config function); the module imports only now, so the registry stays cheap."""
@@ -38,7 +41,7 @@ TASKS: dict[str, Task] = {
     "safe_wipe": Task("mjx_hj.envs.safe_wipe", "SafeWipe"),
     "stack_blocks_3": Task("mjx_hj.envs.stack_blocks", "StackBlocks3", "default_config_stack_blocks_3"),
     "stack_blocks_4": Task("mjx_hj.envs.stack_blocks", "StackBlocks4", "default_config_stack_blocks_4"),
-    "drifting_boat": Task("mjx_hj.envs.toy", "DriftingBoat", panda=False),  # the evaluator's name
+    "drifting_boat": Task("mjx_hj.envs.toy", "DriftingBoat", panda=False, native_obs_mode="toy"),  # the evaluator's name
 }
 # Other names of a registered env -> its canonical name (one place for the toy env's two names).
 ALIASES: dict[str, str] = {"toy": "drifting_boat"}
@@ -50,6 +53,11 @@ def canonical_name(name: str) -> str:
     """The registry's canonical name of ``name`` (``toy`` -> ``drifting_boat``); raises for unknown names."""
     _lookup(name)
     return ALIASES.get(name, name)
+
+
+def native_obs_mode(name: str) -> str:
+    """The observation mode of ``name``'s own observation (``gt``; ``toy`` for the toy env)."""
+    return _lookup(name).native_obs_mode
 
 
 def default_config(name: str) -> Any:

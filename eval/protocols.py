@@ -31,9 +31,10 @@ import numpy as np
 from mjx_hj import constraints as constraint_language
 from mjx_hj import filter as safety
 from mjx_hj import validation
-from mjx_hj.envs import canonical_name, make
+from mjx_hj.envs import canonical_name, make, native_obs_mode
 from mjx_hj.envs.base import Env
 from mjx_hj.eval import report
+from mjx_hj.eval.metrics import warnings_for
 from mjx_hj.eval.rollout import (
     EVAL_SCENES,
     EVAL_SEED,
@@ -68,7 +69,7 @@ def _silent(_: str) -> None:
 
 def default_obs_mode(task: str) -> str:
     """The observation mode a filter of ``task`` reads unless told otherwise: ``toy`` for the toy env, else ``gt``."""
-    return "toy" if canonical_name(task) == "drifting_boat" else "gt"
+    return native_obs_mode(task)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -469,7 +470,7 @@ def write_episode_files(out: Path, tag: str, result: EvalResult, task: str) -> N
         traj.valid,
         out / f"h_{tag}.png",
         episodes=shown,
-        title=f"{report.TASK_TITLES.get(task, task)}, {tag}",
+        title=f"{report.task_title(task)}, {tag}",
     )
 
 
@@ -614,12 +615,4 @@ def run_eval(request: EvalRequest, log: Log = _silent) -> Results:
 
 def nonfinite_warnings(results: Results) -> list[str]:
     """One line per row whose critic gave non-finite values on some steps (fail-closed counts)."""
-    lines = []
-    for r in results.rows:
-        steps = r.row.get("nonfinite_q_steps", 0)
-        if steps:
-            lines.append(
-                f"warning: {results.task} {r.tag}: the critic was non-finite on {steps} steps "
-                "(treated as unsafe); see the row's nonfinite_q_steps"
-            )
-    return lines
+    return [line for r in results.rows for line in warnings_for(r.row)]

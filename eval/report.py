@@ -35,8 +35,14 @@ TASK_TITLES = {
     "stack_blocks_3": "Stack Blocks-3",
     "stack_blocks_4": "Stack Blocks-4",
     "drifting_boat": "Drifting Boat (toy)",
-    "toy": "Drifting Boat (toy)",
 }
+
+
+def task_title(task: str) -> str:
+    """The title of ``task`` (registry aliases resolved; unknown names as they are)."""
+    from mjx_hj.envs import ALIASES
+
+    return TASK_TITLES.get(ALIASES.get(task, task), task)
 # The columns the paper reports per task (Tables 1 and 5).
 TASK_COLUMNS = {
     "safe_grab": ("SR", "CR", "IR"),
@@ -353,7 +359,7 @@ def run_table(results: Mapping[str, Any]) -> str:
     """One run's rows, each metric as ``ours (paper)``; fractions in [0, 1]."""
     task = results["task"]
     lines = [
-        f"### {TASK_TITLES.get(task, task)}: ours (paper)",
+        f"### {task_title(task)}: ours (paper)",
         "",
         "| Method | Filter / Action | SR | CR | OC | IR | Episodes | Blown up |",
         "|---|---|---|---|---|---|---|---|",

@@ -23,14 +23,11 @@ finite. A spec without the hash (filters saved before it existed) loads with an
 from __future__ import annotations
 
 import dataclasses
-import gc
 import hashlib
 import json
 import numbers
 import os
 import re
-import sys
-import types
 import warnings
 from typing import Any
 
@@ -41,7 +38,7 @@ import orbax.checkpoint as ocp
 from flax import struct
 
 from mjx_hj import validation
-from mjx_hj.errors import one_line
+from mjx_hj.errors import drop_failed_reads, one_line, storage_error
 from mjx_hj.hj import OBJECTIVES
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 
@@ -347,7 +344,7 @@ def read_stored_params(path: str | os.PathLike, spec: FilterSpec) -> dict[str, A
         try:
             stored = checkpointer.metadata(params_dir).item_metadata
         except Exception as err:  # orbax raises several types for damaged checkpoints
-            raise ValueError(f"trained filter at {path}: params are corrupt ({_storage_error(err)})") from None
+            raise ValueError(f"trained filter at {path}: params are corrupt ({storage_error(err)})") from None
         if stored is None:
             raise ValueError(f"trained filter at {path}: params are corrupt (no readable metadata)")
         stored = stored.tree
@@ -365,39 +362,9 @@ def read_stored_params(path: str | os.PathLike, spec: FilterSpec) -> dict[str, A
         try:
             return checkpointer.restore(params_dir, target)
         except Exception as err:
-            message = _storage_error(err)
-            _drop_failed_reads()
+            message = storage_error(err)
+            drop_failed_reads()
             raise ValueError(f"trained filter at {path}: params are corrupt ({message})") from None
-
-
-def _storage_error(err: BaseException) -> str:
-    """One line for an orbax/TensorStore read error: its root cause (``raise ... from``; it
-    names the array and what failed, e.g. "ZSTD_decompressStream() failed: Data corruption
-    detected"), without the TensorStore spec dump that follows the first line."""
-    while err.__cause__ is not None:
-        err = err.__cause__
-    return one_line(err).split(" See full TensorStore details")[0]
-
-
-def _drop_failed_reads() -> None:
-    """Collect the reads a failed orbax restore leaves behind, without their tracebacks.
-
-    The sibling array reads of a failed restore are coroutines that raise the same TensorStore
-    error when finalised; Python prints each as "Exception ignored in: <coroutine ...>" with a
-    60-line dump, after the one-line error. Collect them now with those reports dropped
-    (anything else still reaches the previous hook).
-    """
-    previous = sys.unraisablehook
-
-    def hook(report: Any) -> None:
-        if not isinstance(report.object, types.CoroutineType):
-            previous(report)
-
-    sys.unraisablehook = hook
-    try:
-        gc.collect()
-    finally:
-        sys.unraisablehook = previous
 
 
 def _verify(path: str, spec: FilterSpec, params: Any) -> None:

@@ -57,6 +57,11 @@ def seed(name: str, value: Any) -> int:
 
 
 def interval(low: float | None, high: float | None, low_open: bool = False, high_open: bool = False) -> str:
-    left = "(-inf" if low is None else ("(" if low_open else "[") + f"{low:g}"
-    right = "inf)" if high is None else f"{high:g}" + (")" if high_open else "]")
+    """``[low, high]`` as text, open ends in parentheses; integers in full (seeds: 4294967295)."""
+    left = "(-inf" if low is None else ("(" if low_open else "[") + _number(low)
+    right = "inf)" if high is None else _number(high) + (")" if high_open else "]")
     return f"{left}, {right}"
+
+
+def _number(value: float) -> str:
+    return str(value) if isinstance(value, int) else f"{value:g}"

@@ -55,7 +55,7 @@ def test_out_in_a_directory_without_write_permission(tmp_path, capsys):
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--seed", "99999999999999999999"], "--seed=99999999999999999999 is outside the accepted range [0, 4.29497e+09]"),
+        (["--seed", "99999999999999999999"], "--seed=99999999999999999999 is outside the accepted range [0, 4294967295]"),
         (["--seed", "-1"], "--seed=-1 is outside the accepted range"),
         (["--batch-size", "0"], "--batch-size=0 is outside the accepted range [1, inf)"),
         (["--batch-size", "-3"], "--batch-size=-3 is outside the accepted range [1, inf)"),
@@ -142,7 +142,7 @@ def test_protocol_library_matches_a_direct_evaluate_call():
     flagged = protocols.Results(results.task, (protocols.RowResult(dict(row.row, nonfinite_q_steps=4), row.spec,
                                                                    row.evaluation),), results.json)
     (warning,) = protocols.nonfinite_warnings(flagged)
-    assert "nominal" in warning and "4 steps" in warning
+    assert "nominal" in warning and "not finite on 4 step(s)" in warning
 
 
 def test_request_rejects_what_eval_would_misread():

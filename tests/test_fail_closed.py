@@ -8,7 +8,6 @@ import mjx_hj  # noqa: F401
 
 import dataclasses
 import json
-import os
 import shutil
 import warnings
 from pathlib import Path

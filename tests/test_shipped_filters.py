@@ -67,11 +67,13 @@ def test_short_demo_run_and_the_filter_collides_less_than_the_nominal(tmp_path, 
     assert video.stat().st_size > 10_000
 
 
-def test_demo_refuses_a_missing_checkpoint(tmp_path):
+def test_demo_refuses_a_missing_checkpoint(tmp_path, capsys):
     from mjx_hj.cli import main
 
-    with pytest.raises(SystemExit, match="no filter at"):
-        main(["demo", "--ckpt", str(tmp_path / "nothing"), "--out", str(tmp_path / "out")])
+    assert main(["demo", "--ckpt", str(tmp_path / "nothing"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no filter at" in err[0]
+    assert not (tmp_path / "out").exists()
 
 
 def test_shipped_stack_blocks_filter_grasps_the_target_where_the_nominal_grasps_the_wrong_block():

@@ -30,7 +30,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from mjx_hj.errors import one_line
+from mjx_hj.errors import drop_failed_reads, storage_error
 from mjx_hj.outputs import remove_empty_tree
 
 # Fields that do not change the computation: they may differ on resume.
@@ -164,8 +164,10 @@ class RunCheckpoints:
         try:
             stored = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         except Exception as err:  # orbax raises several types for damaged directories
+            message = storage_error(err)
+            drop_failed_reads()
             raise CorruptCheckpointError(
-                f"checkpoint {where} is incomplete or corrupt: meta unreadable ({one_line(err)})"
+                f"checkpoint {where} is incomplete or corrupt: meta unreadable ({message})"
             ) from None
         differ = self._differences(stored)
         if differ:
@@ -179,8 +181,10 @@ class RunCheckpoints:
             )["state"]
             state = _restore_empty(state, abstract_state)
         except Exception as err:
+            message = storage_error(err)
+            drop_failed_reads()
             raise CorruptCheckpointError(
-                f"checkpoint {where} is incomplete or corrupt: state unreadable ({one_line(err)})"
+                f"checkpoint {where} is incomplete or corrupt: state unreadable ({message})"
             ) from None
         if int(state.epoch.reshape(-1)[0]) != step:
             raise CorruptCheckpointError(

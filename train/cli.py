@@ -31,7 +31,6 @@ from mjx_hj.train.config import TrainConfig
 
 SET_BY_NAMED_OPTIONS = ("task", "obs_mode", "filter_kind")  # --task / --obs / --filter
 BUILT_OBS_MODES = ("gt",)  # of mjx_hj.trained.OBS_MODES, what --obs may choose for MJX tasks now
-TOY_OBS_MODE = "toy"  # mjx_hj.trained.OBS_MODES' mode of the toy env: its own state
 
 
 def _option_type(field: dataclasses.Field):
@@ -68,7 +67,8 @@ def obs_mode_for(task: str, requested: str) -> str:
             f"--obs {requested!r}: the VL path (pooled latents from mjx_hj.encoders) is not built "
             f"yet; accepted: {list(BUILT_OBS_MODES)}"
         )
-    return TOY_OBS_MODE if envs.canonical_name(task) == envs.canonical_name(TOY_OBS_MODE) else requested
+    native = envs.native_obs_mode(task)
+    return requested if native == "gt" else native
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
