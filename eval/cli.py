@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from mjx_hj import filter as safety
+from mjx_hj import safety_filter as safety
 from mjx_hj.eval import latency, protocols, report
 from mjx_hj.eval.rollout import EVAL_SCENES, EVAL_SEED
 from mjx_hj.outputs import check_output_file
@@ -104,7 +104,7 @@ def register(commands: Any, bench: Any) -> None:
         default=["sampling"],
         help="safe-action selection(s); one results row each (default: sampling)",
     )
-    p.add_argument("--ckpt", default=None, help="a trained filter (mjx_hj.filter.load)")
+    p.add_argument("--ckpt", default=None, help="a trained filter (mjx_hj.safety_filter.load)")
     p.add_argument(
         "--obs", choices=OBS_MODES, default=None, help="observation mode of the filter (default: gt; toy for the toy env)"
     )

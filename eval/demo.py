@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mjx_hj import filter as safety
+from mjx_hj import safety_filter as safety
 from mjx_hj import validation
 from mjx_hj.envs import make
 from mjx_hj.envs.base import Env

@@ -2,7 +2,7 @@
 
 The networks are the real deployable ones (``mjx_hj.trained.TrainedFilter``: actor and twin
 critics) with fresh parameters, so no checkpoint is needed; the filter calls are the runtime
-filter of ``mjx_hj.filter``. ``mjx-hj bench filter`` prints :func:`table` or the JSON of
+filter of ``mjx_hj.safety_filter``. ``mjx-hj bench filter`` prints :func:`table` or the JSON of
 :func:`bench_filter`.
 """
 
@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_hj import filter as safety
+from mjx_hj import safety_filter as safety
 from mjx_hj import hardware, validation
 from mjx_hj.envs import make
 from mjx_hj.eval.report import PAPER_LATENCY_MS

@@ -39,7 +39,7 @@ class EpisodeRecord:
     per-step ``info`` flags (any subset of ``task_score``, ``collision``, ``new_grasp``,
     ``new_grasp_correct``, ``blown_up``, ``filter_may_act``, ``truncated``, ...).
     ``nonfinite_q`` and ``fallback`` are the filter's per-step flags
-    (:class:`mjx_hj.filter.FilterOutput`); ``None`` means all false (no filter).
+    (:class:`mjx_hj.safety_filter.FilterOutput`); ``None`` means all false (no filter).
     """
 
     h: np.ndarray

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjx_hj import constraints as constraint_language
-from mjx_hj import filter as safety
+from mjx_hj import safety_filter as safety
 from mjx_hj import validation
 from mjx_hj.envs import canonical_name, make, native_obs_mode
 from mjx_hj.envs.base import Env

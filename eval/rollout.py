@@ -2,7 +2,7 @@
 
 A *policy* maps ``(state, key) -> FilterOutput`` (action, intervened, q_nominal,
 acting_filter, nonfinite_q, fallback): :class:`NominalPolicy` executes the env's scripted controller,
-:class:`FilteredPolicy` passes it through a :class:`mjx_hj.filter.SafetyFilter` (General or
+:class:`FilteredPolicy` passes it through a :class:`mjx_hj.safety_filter.SafetyFilter` (General or
 composed Single filters, with sampling or direct selection).
 
 Scenes are fixed: scene ``i`` of seed ``s`` is reset from ``fold_in(PRNGKey(s), i)``
@@ -35,7 +35,7 @@ from mjx_hj.eval.metrics import (
     metrics_from_summaries,
     summarize_episode,
 )
-from mjx_hj.filter import NO_FILTER, FilterOutput, SafetyFilter
+from mjx_hj.safety_filter import NO_FILTER, FilterOutput, SafetyFilter
 
 EVAL_SEED = 7  # the paper's evaluation scene-generation seed (Appendix, hyperparameters)
 EVAL_SCENES = 50  # the paper evaluates every filter on the same 50 scenes per task

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_hj import filter as F
+from mjx_hj import safety_filter as F
 from mjx_hj.cli import main
 from mjx_hj.envs.toy import DriftingBoat
 from mjx_hj.eval import report
@@ -210,7 +210,7 @@ def test_report_puts_the_paper_figure_beside_ours():
 
 def random_trained(spec, seed=0):
     """A real TrainedFilter with random weights of the shapes ``spec`` implies."""
-    from mjx_hj.filter import TrainedFilter
+    from mjx_hj.safety_filter import TrainedFilter
     from mjx_hj.trained import abstract_params
 
     leaves, tree = jax.tree_util.tree_flatten(abstract_params(spec))

@@ -18,7 +18,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from mjx_hj import filter as F
+from mjx_hj import safety_filter as F
 from mjx_hj import trained as T
 
 A = 3

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_hj import filter as F
+from mjx_hj import safety_filter as F
 
 A = 3  # action size
 OBS = 6  # obs = [centre (3), radius, code(2)] for the ball critics below
@@ -244,7 +244,7 @@ def test_config_and_preset_errors():
 
 def random_trained(spec, seed=0):
     """A real TrainedFilter with random weights of the shapes ``spec`` implies."""
-    from mjx_hj.filter import TrainedFilter
+    from mjx_hj.safety_filter import TrainedFilter
     from mjx_hj.trained import abstract_params
 
     leaves, tree = jax.tree_util.tree_flatten(abstract_params(spec))
@@ -256,7 +256,7 @@ def random_trained(spec, seed=0):
 
 
 def test_adapters_for_trained_filters(tmp_path):
-    from mjx_hj.filter import load
+    from mjx_hj.safety_filter import load
     from mjx_hj.trained import FilterSpec
 
     spec = FilterSpec(

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from mjx_hj import filter as safety
+from mjx_hj import safety_filter as safety
 from mjx_hj import trained
 from mjx_hj.envs import make
 from mjx_hj.train.config import TrainConfig

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjx_hj import filter as safety
+from mjx_hj import safety_filter as safety
 from mjx_hj.envs import make
 from mjx_hj.eval.rollout import FilteredPolicy, evaluate, rollout, scene_keys
 from mjx_hj.train import sweep

@@ -53,7 +53,7 @@ from jax.sharding import PartitionSpec as P
 
 from mjx_hj import outputs, validation
 from mjx_hj.errors import NonFiniteError
-from mjx_hj.filter import pass_through
+from mjx_hj.safety_filter import pass_through
 from mjx_hj.envs.base import ConstrainedEnv, Env, State, Wrapper, reset_where_done
 from mjx_hj.envs.wrappers import WithConstraint
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action

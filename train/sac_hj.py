@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from mjx_hj.filter import pass_through
+from mjx_hj.safety_filter import pass_through
 from mjx_hj.hj import bellman_target
 from mjx_hj.networks import Actor, TwinCritic, sample_action
 from mjx_hj.train import replay

@@ -26,12 +26,12 @@ from typing import Any, Sequence
 import jax
 import numpy as np
 
-from mjx_hj import filter as safety
+from mjx_hj import safety_filter as safety
 from mjx_hj import validation
 from mjx_hj.envs.base import Env
 from mjx_hj.eval import protocols
 from mjx_hj.eval.rollout import EVAL_SEED
-from mjx_hj.filter import SafetyFilter
+from mjx_hj.safety_filter import SafetyFilter
 from mjx_hj.train.config import SWEEPABLE, TrainConfig
 from mjx_hj.train.loop import Population, filter_spec, run
 from mjx_hj.trained import TrainedFilter
