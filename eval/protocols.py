@@ -47,10 +47,11 @@ from mjx_hj.eval.rollout import (
     worst_episodes,
 )
 from mjx_hj.outputs import check_output_dir, output_dir
-from mjx_hj.trained import KINDS, OBS_MODES, TrainedFilter
+from mjx_hj.safety_filter import FILTER_KINDS
+from mjx_hj.trained import OBS_MODES, TrainedFilter
 
 PROTOCOLS: tuple[str, ...] = ("main", "constraint")
-FILTER_CHOICES: tuple[str, ...] = ("nominal",) + KINDS  # what ``mjx-hj eval --filter`` takes
+FILTER_CHOICES: tuple[str, ...] = ("nominal",) + FILTER_KINDS  # what ``mjx-hj eval --filter`` takes
 # The files an evaluation writes into its run directory (glob patterns); a new run there
 # removes the previous run's before writing its own.
 RUN_FILES: tuple[str, ...] = ("results.json", "results.md", "episodes_*.npz", "h_*.png", "video_*.mp4")
@@ -158,7 +159,7 @@ def require_renderer() -> None:
 class EvalRequest:
     """What one ``mjx-hj eval`` run evaluates and where it writes; validated on construction.
 
-    ``filter_kind`` is ``"nominal"`` or a trained kind (:data:`mjx_hj.trained.KINDS`, needs
+    ``filter_kind`` is ``"nominal"`` or a trained kind (:data:`mjx_hj.safety_filter.FILTER_KINDS`, needs
     ``ckpt``); each selection mode gives one row. ``obs`` ``None`` is the task's default
     (:func:`default_obs_mode`). ``constraint`` sets one constraint for every scene (``None``:
     each scene's own). ``videos`` films the N worst episodes of each row, ``video_scenes``

@@ -54,7 +54,9 @@ from mjx_hj import validation
 
 Selection = Literal["sampling", "direct"]
 SELECTIONS: tuple[str, ...] = ("sampling", "direct")
-COMPOSITIONS: tuple[str, ...] = ("general", "single")
+# The filter kinds: one General critic for every constraint, or Single critics (one per atomic
+# constraint) composed at run time. The one home of the tuple (specs, configs and CLIs import it).
+FILTER_KINDS: tuple[str, ...] = ("general", "single")
 NO_FILTER = -1  # ``acting_filter`` when a_nom was executed
 
 
@@ -391,9 +393,9 @@ class SafetyFilter:
     constraint_size: int = struct.field(pytree_node=False, default=0)
 
     def __post_init__(self) -> None:
-        if self.composition not in COMPOSITIONS:
+        if self.composition not in FILTER_KINDS:
             raise ValueError(
-                f"unknown composition {self.composition!r}; accepted: {list(COMPOSITIONS)}"
+                f"unknown composition {self.composition!r}; accepted: {list(FILTER_KINDS)}"
             )
         if self.composition == "general" and len(self.critics) != 1:
             raise ValueError(f"a general filter has one critic, got {len(self.critics)}")
@@ -453,7 +455,7 @@ def from_trained(trained: Any, config: FilterConfig | None = None) -> SafetyFilt
             )
         n = int(spec.n_filters)
         return single_filters([trained.single(k) for k in range(n)], config, n)
-    raise ValueError(f"unknown filter kind {spec.kind!r}; accepted: {list(COMPOSITIONS)}")
+    raise ValueError(f"unknown filter kind {spec.kind!r}; accepted: {list(FILTER_KINDS)}")
 
 
 def __getattr__(name: str) -> Any:
@@ -466,7 +468,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "COMPOSITIONS",
+    "FILTER_KINDS",
     "FilterConfig",
     "FilterOutput",
     "FunctionCritic",

@@ -41,9 +41,9 @@ from mjx_hj import validation
 from mjx_hj.errors import drop_failed_reads, one_line, storage_error
 from mjx_hj.hj import OBJECTIVES
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
+from mjx_hj.safety_filter import FILTER_KINDS
 
 OBS_MODES = ("gt", "vl", "toy")
-KINDS = ("general", "single")
 STORAGE_DTYPES = ("float32", "float16")  # on disk; always float32 in memory
 HASH_SCHEME = b"mjx-hj params sha256 v1\n"  # bump if what params_sha256 covers changes
 _SHA256_HEX = re.compile(r"[0-9a-f]{64}")
@@ -131,8 +131,8 @@ class FilterSpec:
             raise ValueError(f"params_sha256={self.params_sha256!r} must be 64 lowercase hex digits or null")
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
-        if self.kind not in KINDS:
-            raise ValueError(f"kind {self.kind!r} is not one of {list(KINDS)}")
+        if self.kind not in FILTER_KINDS:
+            raise ValueError(f"kind {self.kind!r} is not one of {list(FILTER_KINDS)}")
         if self.storage_dtype not in STORAGE_DTYPES:
             raise ValueError(f"storage_dtype {self.storage_dtype!r} is not one of {list(STORAGE_DTYPES)}")
         if self.objective not in OBJECTIVES:

@@ -23,13 +23,14 @@ import sys
 from pathlib import Path
 
 from mjx_hj import trained
+from mjx_hj.safety_filter import FILTER_KINDS
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 def shipped_filters(root: Path) -> list[Path]:
-    """The filter directories ``root/<task>/<kind>`` (kind in ``trained.KINDS``) with a spec.json."""
-    return sorted(p.parent for p in root.glob("*/*/spec.json") if p.parent.name in trained.KINDS)
+    """The filter directories ``root/<task>/<kind>`` (kind in ``FILTER_KINDS``) with a spec.json."""
+    return sorted(p.parent for p in root.glob("*/*/spec.json") if p.parent.name in FILTER_KINDS)
 
 
 def stored_hash(path: Path) -> str:

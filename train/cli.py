@@ -25,6 +25,7 @@ from typing import Any
 import jax
 
 from mjx_hj import envs, validation
+from mjx_hj.safety_filter import FILTER_KINDS
 from mjx_hj.envs.base import Env
 from mjx_hj.hardware import best_time_s, describe, hardware_info
 from mjx_hj.train.config import TrainConfig
@@ -245,7 +246,7 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
         parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
         parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
         if name == "train":
-            parser.add_argument("--filter", default="general", choices=("general", "single"))
+            parser.add_argument("--filter", default="general", choices=FILTER_KINDS)
             parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                                 help="end this call after that many epochs (checkpointed; --resume continues)")
             parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",

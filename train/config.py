@@ -23,7 +23,7 @@ from flax import struct
 import numpy as np
 
 from mjx_hj import hj, validation
-from mjx_hj.trained import KINDS as FILTER_KINDS
+from mjx_hj.safety_filter import FILTER_KINDS
 from mjx_hj.trained import OBS_MODES, STORAGE_DTYPES
 
 # Scalars become float32 arrays (Hyper): a value beyond this is finite in Python but inf there.
