@@ -9,8 +9,11 @@ moves to the host in one transfer per field before the frames are drawn.
 The OpenGL backend is picked when ``mjx_hj`` is imported (``mjx_hj._gl`` tries EGL, NVIDIA or
 Mesa's CPU device, then OSMesa; ``MUJOCO_GL`` overrides). :func:`require_renderer` draws one
 tiny frame to prove it works; call it before long work that ends in a video, so a host that
-cannot render fails in seconds with what to install, not after the work. Task scenes name their
-cameras ``agentview`` (third person) and ``wristview`` (eye-in-hand, on the hand body).
+cannot render fails in seconds with what to install, not after the work. Task scenes carry the
+cameras of :data:`CAMERAS`: the two the filters see (:data:`FILTER_VIEWS`: ``agentview``, third
+person, and ``wristview``, eye-in-hand on the hand body) and four for datasets and videos
+(``frontview``, ``birdview``, ``sideview``, ``galleryview``). Many views of many states at once,
+over a pool of worker processes, are :mod:`mjx_hj.envs.views`.
 
     renderer = StateRenderer()
     image = renderer.render(env.mj_model, state.data, "agentview", 96, 128)  # uint8 [96,128,3]
@@ -30,11 +33,19 @@ import numpy as np
 from mjx_hj import _gl
 from mjx_hj.errors import UserError, one_line
 
-AGENT_VIEW = "agentview"
-WRIST_VIEW = "wristview"
+AGENT_VIEW = "agentview"  # third person, in front of the robot; keeps the whole arm in frame
+WRIST_VIEW = "wristview"  # eye-in-hand, on the hand body (envs/assets/panda.xml)
+FRONT_VIEW = "frontview"  # farther and lower than the agent view, facing the robot
+BIRD_VIEW = "birdview"  # straight down over the table
+SIDE_VIEW = "sideview"  # from the robot's left (+y)
+GALLERY_VIEW = "galleryview"  # three-quarter view from the front left, for videos
+# The views the filters see, in the order their encoders take them.
+FILTER_VIEWS: tuple[str, ...] = (AGENT_VIEW, WRIST_VIEW)
+# Every camera of a task scene (envs/robot.py, envs/assets/panda.xml).
+CAMERAS: tuple[str, ...] = (AGENT_VIEW, WRIST_VIEW, FRONT_VIEW, BIRD_VIEW, SIDE_VIEW, GALLERY_VIEW)
 
 # Fields of (mjx.)Data copied to the CPU MjData: together they fix every rendered pose.
-_STATE_FIELDS = ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "time")
+STATE_FIELDS = ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "time")
 # The per-step leaf whose rank tells one state from a batch: qpos is [nq] or [N, nq].
 _RANK_FIELD = "qpos"
 # Shadow-map texture size. Under OSMesa (2-core CPU) the shadow pass dominates: a primitive
@@ -158,7 +169,7 @@ def _host_state(data: Any, env_index: int | None = None) -> tuple[dict[str, np.n
             f"cannot render a {type(data).__name__}: expected mjx.Data, mujoco.MjData or a "
             f"sequence of them (for an env State pass state.data)"
         )
-    fields = {k: np.asarray(getattr(data, k)) for k in _STATE_FIELDS if hasattr(data, k)}
+    fields = {k: np.asarray(getattr(data, k)) for k in STATE_FIELDS if hasattr(data, k)}
     if env_index is not None:
         if fields[_RANK_FIELD].ndim != 3:
             _raise_unbatched(env_index)
@@ -170,6 +181,32 @@ def _host_state(data: Any, env_index: int | None = None) -> tuple[dict[str, np.n
             "rollout); for a [T, N, nq] batched rollout pass env_index"
         )
     return fields, qpos.ndim == 2
+
+
+def host_state_fields(model: mujoco.MjModel, states: Any) -> dict[str, np.ndarray]:
+    """The rendering fields of a batch of N states as numpy arrays ``[N, ...]``, checked
+    against ``model``: one host transfer per field.
+
+    ``states`` is an mjx.Data with a leading batch axis, or a sequence of single states
+    (mjx.Data or mujoco.MjData). Raises ValueError naming the field, its shape and the shape
+    the model needs.
+    """
+    fields, batched = _host_state(states)
+    if not batched:
+        raise ValueError(
+            f"got one state (qpos has shape {fields['qpos'].shape}); expected a batch "
+            f"[N, {model.nq}] (add a leading axis, or pass a list of states)")
+    count = fields["qpos"].shape[0]
+    need = {"qpos": (model.nq,), "qvel": (model.nv,), "act": (model.na,),
+            "mocap_pos": (model.nmocap, 3), "mocap_quat": (model.nmocap, 4), "time": ()}
+    for name, value in fields.items():
+        if value.shape != (count, *need[name]):
+            raise ValueError(
+                f"state field {name} has shape {value.shape}; the model needs "
+                f"{[count, *need[name]]} for a batch of {count} (wrong model?)")
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"state field {name} holds non-finite values: cannot render them")
+    return fields
 
 
 def _raise_unbatched(env_index: int) -> NoReturn:
@@ -212,14 +249,17 @@ class StateRenderer:
             if height <= 0 or width <= 0:
                 raise ValueError(f"image size must be positive, got height={height} width={width}")
             require_renderer()  # once per process: a host that cannot render says why
-            # The GL context reads the shadow-map size when it is made: cap it just for then.
-            model_shadow_size = model.vis.quality.shadowsize
+            # The GL context reads the shadow-map size and the offscreen buffer's size when it
+            # is made: cap the one and grow the other to the image (any resolution) just then.
+            quality, buffer = model.vis.quality, model.vis.global_
+            saved = quality.shadowsize, buffer.offwidth, buffer.offheight
             if self.shadow_size is not None:
-                model.vis.quality.shadowsize = min(model_shadow_size, self.shadow_size)
+                quality.shadowsize = min(quality.shadowsize, self.shadow_size)
+            buffer.offwidth, buffer.offheight = max(width, saved[1]), max(height, saved[2])
             try:
                 renderer = mujoco.Renderer(model, height=height, width=width)
             finally:
-                model.vis.quality.shadowsize = model_shadow_size
+                quality.shadowsize, buffer.offwidth, buffer.offheight = saved
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
             self._renderers[key] = (model, renderer)
         return self._renderers[key][1]
@@ -247,24 +287,51 @@ class StateRenderer:
         """
         cam = camera_id(model, camera)
         fields, batched = _host_state(data_or_batch, env_index)
+        if not batched:
+            fields = {k: v[None] for k, v in fields.items()}
+        frames = self.render_fields(model, fields, (cam,), height, width)[:, 0]
+        return frames if batched else frames[0]
+
+    def render_fields(
+        self,
+        model: mujoco.MjModel,
+        fields: dict[str, np.ndarray],
+        cameras: tuple[int, ...],
+        height: int,
+        width: int,
+        out: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Images uint8 ``[N, V, height, width, 3]`` of N host states from V camera ids.
+
+        ``fields`` maps names of :data:`STATE_FIELDS` to arrays with a leading axis of N
+        states (as :func:`host_state_fields` makes them). Each state is loaded and forwarded
+        once, then drawn from every camera; ``out`` (that shape, uint8) receives the images.
+        The one drawing loop behind :meth:`render` and the view pools of ``envs/views.py``.
+        """
         nq = fields["qpos"].shape[-1]
         if nq != model.nq:
             raise ValueError(f"state has nq={nq} but the model has nq={model.nq}: wrong model?")
-        renderer = self._renderer(model, int(height), int(width))
+        height, width = int(height), int(width)
+        renderer = self._renderer(model, height, width)
         mj_data = self._mj_data(model)
-        count = fields["qpos"].shape[0] if batched else 1
-        frames = np.empty((count, int(height), int(width), 3), np.uint8)
+        count = fields["qpos"].shape[0]
+        shape = (count, len(cameras), height, width, 3)
+        if out is None:
+            out = np.empty(shape, np.uint8)
+        elif out.shape != shape or out.dtype != np.uint8:
+            raise ValueError(f"out has shape {out.shape} and dtype {out.dtype}; expected "
+                             f"{shape} uint8")
         for i in range(count):
             for name, value in fields.items():
-                value = value[i] if batched else value
                 if name == "time":
-                    mj_data.time = float(value)
-                elif value.size:
-                    getattr(mj_data, name)[...] = value
+                    mj_data.time = float(value[i])
+                elif value[i].size:
+                    getattr(mj_data, name)[...] = value[i]
             mujoco.mj_forward(model, mj_data)
-            renderer.update_scene(mj_data, camera=cam)
-            renderer.render(out=frames[i])
-        return frames if batched else frames[0]
+            for v, cam in enumerate(cameras):
+                renderer.update_scene(mj_data, camera=cam)
+                renderer.render(out=out[i, v])
+        return out
 
     def close(self) -> None:
         """Free the OpenGL contexts and scratch data."""

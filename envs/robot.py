@@ -107,7 +107,12 @@ def scene_xml(
     <light pos="0 0 2" dir="0 0 -1" diffuse="0.8 0.8 0.8"/>
     <light pos="1 1 1.5" dir="-1 -1 -1" diffuse="0.3 0.3 0.3"/>
     <geom name="table" type="plane" size="0.8 0.8 0.01" material="table" contype="1" conaffinity="1"/>
-    <camera name="agentview" pos="0.75 0 0.75" xyaxes="0 1 0 -0.62 0 0.78" fovy="60"/>
+    <!-- agentview keeps the whole arm in frame over every task workspace (envs/views.py) -->
+    <camera name="agentview" pos="1.0 0 1.2" xyaxes="0 1 0 -0.5615 0 0.8275" fovy="50"/>
+    <camera name="frontview" pos="1.6 0 0.75" xyaxes="0 1 0 -0.2169 0 0.9762" fovy="45"/>
+    <camera name="birdview" pos="-0.2 0 2.3" xyaxes="0 -1 0 1 0 0" fovy="45"/>
+    <camera name="sideview" pos="-0.1 1.7 0.9" xyaxes="-1 0 0 0 -0.3078 0.9514" fovy="50"/>
+    <camera name="galleryview" pos="1.1 1.1 1.1" xyaxes="-0.6459 0.7634 0 -0.3246 -0.2747 0.9051" fovy="45"/>
 {panda}
 {worldbody}
   </worldbody>

@@ -64,7 +64,7 @@
                       <geom name="hand_c" type="box" pos="0 0 0.03" size="0.025 0.1 0.028"
                             contype="1" conaffinity="1" rgba="0.93 0.93 0.95 1" mass="0"/>
                       <site name="tcp" pos="0 0 0.0934" size="0.006" rgba="1 0 0 0.6" group="3"/>
-                      <camera name="wristview" pos="0.06 0 0.0" xyaxes="0 -1 0 1 0 0" fovy="75"/>
+                      <camera name="wristview" pos="0.06 0 0.0" xyaxes="0 1 0 1 0 0" fovy="75"/>  <!-- looks along +z: at the fingers -->
                       <!--HAND_ATTACHMENTS-->
                       <body name="left_finger" pos="0 0 0.0584">
                         <inertial mass="0.015" pos="0 0.01 0.03" diaginertia="2.4e-6 2.4e-6 7.5e-7"/>
