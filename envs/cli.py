@@ -33,6 +33,7 @@ import jax.numpy as jnp
 
 import mjx_hj.envs as envs_lib
 from mjx_hj.envs.base import Env, State
+from mjx_hj.envs import render_bench
 
 TOY_TASK = "toy"
 
@@ -180,3 +181,4 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
     parser.add_argument("--json", action="store_true",
                         help="print one JSON object per task instead of text")
     parser.set_defaults(func=run_bench_env)
+    render_bench.register(bench)

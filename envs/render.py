@@ -52,6 +52,12 @@ _RANK_FIELD = "qpos"
 # Panda scene took ~100-185 ms a frame with MuJoCo's default 4096, ~30-50 ms with 1024 (which
 # looks the same at <= 256 px) and ~5 ms with shadows off, at 128 and 224 px.
 SHADOW_SIZE = 1024
+# Anti-aliasing samples per pixel of batched views (envs/views.py). MuJoCo's default 4x
+# multisampling made a 128x128 Safe Grab frame cost 2-2.5x as much under Mesa's llvmpipe on
+# the 2-core CPU (agent view 14.0 -> 5.6 ms, wrist view 6.8 -> 4.0 ms; 224x224: 19.4 -> 7.2
+# and 12.2 -> 6.0 ms), and an encoder needs no smoothed edges. Videos keep the model's 4x.
+VIEW_MULTISAMPLES = 0
+MAX_MULTISAMPLES = 16
 
 
 class RendererUnavailableError(UserError):
@@ -231,13 +237,20 @@ class StateRenderer:
     (``model.vis``, geom colours) are read when its renderer is made and on every frame.
     """
 
-    def __init__(self, shadow_size: int | None = SHADOW_SIZE, shadows: bool = True) -> None:
+    def __init__(self, shadow_size: int | None = SHADOW_SIZE, shadows: bool = True,
+                 multisamples: int | None = None) -> None:
         """``shadow_size`` caps the model's shadow-map size (``None`` keeps the model's);
-        ``shadows=False`` skips the shadow pass (several times faster under OSMesa)."""
+        ``shadows=False`` skips the shadow pass (several times faster under OSMesa);
+        ``multisamples`` sets the anti-aliasing samples per pixel (``None`` keeps the model's,
+        MuJoCo's default 4; 0 turns it off: see :data:`VIEW_MULTISAMPLES`)."""
         if shadow_size is not None and shadow_size <= 0:
             raise ValueError(f"shadow_size must be positive or None, got {shadow_size}")
+        if multisamples is not None and not 0 <= multisamples <= MAX_MULTISAMPLES:
+            raise ValueError(f"multisamples={multisamples!r} is outside the accepted range "
+                             f"[0, {MAX_MULTISAMPLES}] (or None: the model's)")
         self.shadow_size = shadow_size
         self.shadows = shadows
+        self.multisamples = multisamples
         # Keyed by id(model); the model is kept beside its renderer so the id stays unique.
         self._renderers: dict[tuple[int, int, int], tuple[mujoco.MjModel, mujoco.Renderer]] = {}
         self._scratch: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = {}
@@ -252,14 +265,16 @@ class StateRenderer:
             # The GL context reads the shadow-map size and the offscreen buffer's size when it
             # is made: cap the one and grow the other to the image (any resolution) just then.
             quality, buffer = model.vis.quality, model.vis.global_
-            saved = quality.shadowsize, buffer.offwidth, buffer.offheight
+            saved = quality.shadowsize, quality.offsamples, buffer.offwidth, buffer.offheight
             if self.shadow_size is not None:
                 quality.shadowsize = min(quality.shadowsize, self.shadow_size)
-            buffer.offwidth, buffer.offheight = max(width, saved[1]), max(height, saved[2])
+            if self.multisamples is not None:
+                quality.offsamples = self.multisamples
+            buffer.offwidth, buffer.offheight = max(width, saved[2]), max(height, saved[3])
             try:
                 renderer = mujoco.Renderer(model, height=height, width=width)
             finally:
-                quality.shadowsize, buffer.offwidth, buffer.offheight = saved
+                quality.shadowsize, quality.offsamples, buffer.offwidth, buffer.offheight = saved
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.shadows)
             self._renderers[key] = (model, renderer)
         return self._renderers[key][1]
