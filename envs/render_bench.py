@@ -1,15 +1,16 @@
-"""``mjx-hj bench render``: frames/s of batched camera views (``envs/views.py``), with the machine.
+"""``mjx-hj bench render``: frames/s of batched camera views (envs/views.py) and the machine.
 
     mjx-hj bench render [--task safe_grab] [--size 128] [--views agentview,wristview]
-                        [--batch 256] [--workers K] [--repeats 3] [--json]
+                        [--batch 256] [--workers K] [--repeats 3] [--multisamples 0] [--json]
+    mjx-hj bench render --size 224 --workers 16 --batch 2048 --json   # a 16-core GPU host
 
 The batch is ``--batch`` task states: scene layouts from the env's ``reset`` (vmapped), arm
 postures cycled from :func:`mjx_hj.envs.views.reachable_states` (so the wrist view sees the
 table from many poses). A :class:`~mjx_hj.envs.views.ViewPool` of ``--workers`` processes
 (default: one per core; 0 draws in this process) renders every state from every view; each
 view of each state counts as one frame. Reported: the best of ``--repeats`` timed calls
-(after one warm-up call, :func:`mjx_hj.hardware.best_time_s`), the pool's start-up time, the GL backend and the machine (with its
-load average: on a shared host the figures move with it).
+after one warm-up call (:func:`mjx_hj.hardware.best_time_s`), the pool's start-up time, the
+GL backend and the machine, with its load average (on a shared host the figures move with it).
 """
 
 from __future__ import annotations
@@ -101,15 +102,15 @@ def run_bench_render(args: argparse.Namespace) -> int:
     print(f"  pool start   {result['pool_start_s']:.2f} s")
     print(f"  GL           {result['gl_backend']} ({result['gl_choice']})")
     hw = result["hardware"]
-    print(f"  machine      {hw['cpu']}, {hw['cpu_count']} cores, load {result['load_average_1min']};"
-          f" jax {hw['backend']} {hw['device']}")
+    print(f"  machine      {hw['cpu']}, {hw['cpu_count']} cores, "
+          f"load {result['load_average_1min']}; jax {hw['backend']} {hw['device']}")
     return 0
 
 
 def register(bench: argparse._SubParsersAction) -> None:
     """Add ``bench render`` to the ``mjx-hj`` command."""
     parser = bench.add_parser("render", help="frames/s of batched camera views of task states",
-                              description=__doc__.splitlines()[0].strip("`"))
+                              description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="safe_grab",
                         help=f"task ({', '.join(envs_lib.TASK_NAMES)})")
     parser.add_argument("--size", type=int, default=128, help="image height and width (pixels)")

@@ -1,4 +1,4 @@
-"""Camera views of batches of MJX states over a pool of GL worker processes, and whether a camera keeps the whole arm in frame."""
+"""Camera views of batches of MJX states over a pool of GL processes; the arm-in-frame check."""
 
 from __future__ import annotations
 
@@ -31,9 +31,15 @@ from mjx_hj.hardware import cpu_count
 _WORKER_CODE = ("import json, sys; sys.path[:] = json.loads(sys.argv[2]); "
                 "from mjx_hj.envs.views import _worker_main; _worker_main(int(sys.argv[1]))")
 DEFAULT_SIZE = 224  # encoder input; videos use 256
+MAX_IMAGE_SIZE = 8192
 # States per message to a worker, at most: small enough to balance the load between workers
 # on a shared machine, large enough that messages cost nothing next to drawing.
 MAX_CHUNK = 64
+# The shared image buffer takes at most this, and half of the free room in /dev/shm (a
+# container's /dev/shm may be 64 MB; writing past it kills a worker with SIGBUS): a larger
+# batch renders in rounds.
+MAX_BUFFER_BYTES = 1 << 30
+SHM_DIR = "/dev/shm"
 START_TIMEOUT_S = 600.0  # a worker imports mjx_hj (jax) and makes its GL context
 STOP_TIMEOUT_S = 10.0
 
@@ -223,8 +229,7 @@ def reachable_states(env: Any, count: int, seed: int = 0) -> ReachableStates:
     from mjx_hj.envs.manipulation import DOWN
     from mjx_hj.envs.robot import FINGER_OPEN
 
-    if count < 1:
-        raise ValueError(f"count={count} is outside the accepted range [1, inf)")
+    validation.integer("count", count, 1)
     workspace = tcp_workspace(env)
     rng = np.random.default_rng(seed)
     data = mujoco.MjData(env.mj_model)
@@ -278,9 +283,6 @@ def camera_ids(model: mujoco.MjModel, cameras: Sequence[str | int]) -> tuple[int
     if not cameras:
         raise ValueError(f"no cameras given; the model's cameras are {render.camera_names(model)}")
     return tuple(render.camera_id(model, c) for c in cameras)
-
-
-MAX_IMAGE_SIZE = 8192
 
 
 def _check_size(height: int, width: int) -> tuple[int, int]:
@@ -338,6 +340,18 @@ def _worker_main(fd: int) -> None:
         for buffer in buffers.values():
             buffer.close()
         conn.close()
+
+
+def buffer_states(frame_bytes: int) -> int:
+    """States whose views (``frame_bytes`` each) one round of a pool puts in shared memory:
+    within :data:`MAX_BUFFER_BYTES` and half of the free room in :data:`SHM_DIR`, at least 1."""
+    limit = MAX_BUFFER_BYTES
+    try:
+        room = os.statvfs(SHM_DIR)
+        limit = min(limit, room.f_bavail * room.f_frsize // 2)
+    except OSError:  # no /dev/shm (not Linux): the limit alone
+        pass
+    return max(1, limit // frame_bytes)
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -457,23 +471,9 @@ class ViewPool:
         start = time.perf_counter()
         init = ("init", pickle.dumps(self.model), self.cameras, self.height, self.width,
                 self.multisamples)
-        for _ in range(self.workers):
-            parent_end, child_end = multiprocessing.Pipe()  # a socket pair
-            try:
-                process = subprocess.Popen(
-                    [sys.executable, "-c", _WORKER_CODE, str(child_end.fileno()),
-                     json.dumps(sys.path)],
-                    pass_fds=(child_end.fileno(),), stdin=subprocess.DEVNULL,
-                    stdout=subprocess.DEVNULL)  # stdout stays clean for --json; stderr shows
-            except BaseException:
-                parent_end.close()
-                raise
-            finally:
-                child_end.close()
-            self._workers.processes.append(process)
-            self._workers.connections.append(parent_end)
-            parent_end.send(init)
         try:
+            for _ in range(self.workers):
+                self._spawn(init)
             waiting = dict(enumerate(self._workers.connections))
             deadline = time.monotonic() + START_TIMEOUT_S
             while waiting:
@@ -488,24 +488,58 @@ class ViewPool:
                         _raise_worker_error(index, payload)
                     del waiting[index]
         except BaseException:
-            self.close()
+            self.close()  # no worker outlives a failed start
             raise
         self.start_s = time.perf_counter() - start
+
+    def _spawn(self, init: tuple) -> None:
+        """Start one worker on its end of a socket pair and send it the model and settings."""
+        parent_end, child_end = multiprocessing.Pipe()  # a socket pair
+        try:
+            process = subprocess.Popen(
+                [sys.executable, "-c", _WORKER_CODE, str(child_end.fileno()),
+                 json.dumps(sys.path)],
+                pass_fds=(child_end.fileno(),), stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL)  # stdout stays clean for --json; stderr shows
+        except BaseException:
+            parent_end.close()
+            raise
+        finally:
+            child_end.close()
+        self._workers.processes.append(process)
+        self._workers.connections.append(parent_end)
+        self._send(len(self._workers.connections) - 1, init)
+
+    def _send(self, index: int, message: tuple) -> None:
+        try:
+            self._workers.connections[index].send(message)
+        except OSError:  # a broken pipe: the worker is gone
+            raise self._exited(index) from None
+
+    def _exited(self, index: int) -> ViewWorkerError:
+        process = self._workers.processes[index]
+        try:
+            code = process.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            code = None
+        return ViewWorkerError(f"view worker {index} (pid {process.pid}) exited "
+                               f"(exit code {code})")
 
     def _receive(self, index: int) -> tuple[str, Any]:
         try:
             return self._workers.connections[index].recv()
         except (EOFError, OSError):
-            code = self._workers.processes[index].poll()
-            raise ViewWorkerError(f"view worker {index} exited (exit code {code})") from None
+            raise self._exited(index) from None
 
     def _buffer(self, count: int) -> shared_memory.SharedMemory:
+        """The shared image buffer, grown to hold ``count`` states' views if it is smaller."""
         frame_bytes = len(self.cameras) * self.height * self.width * 3
         buffer = self._workers.buffer
         if buffer is None or buffer.size < count * frame_bytes:
             if buffer is not None:
                 buffer.close()
                 buffer.unlink()
+                self._workers.buffer = None
             buffer = shared_memory.SharedMemory(create=True, size=count * frame_bytes)
             self._workers.buffer = buffer
         return buffer
@@ -533,19 +567,35 @@ class ViewPool:
             raise
 
     def _render_in_workers(self, fields: dict[str, np.ndarray]) -> np.ndarray:
+        """Render in rounds of as many states as the shared buffer may hold (see
+        :func:`buffer_states`), each round's chunks going to whichever worker is free."""
         count = len(fields["qpos"])
-        buffer = self._buffer(count)
-        capacity = buffer.size // (len(self.cameras) * self.height * self.width * 3)
-        chunk = max(1, min(MAX_CHUNK, -(-count // (4 * self.workers))))
-        starts = list(range(0, count, chunk))[::-1]  # popped from the end: in order
+        frame_shape = (len(self.cameras), self.height, self.width, 3)
+        rows = min(count, buffer_states(int(np.prod(frame_shape))))
+        buffer = self._buffer(rows)
+        out = np.empty((count, *frame_shape), np.uint8)
+        for first in range(0, count, rows):
+            last = min(count, first + rows)
+            self._render_round(fields, first, last, buffer, rows)
+            images = np.ndarray((rows, *frame_shape), np.uint8, buffer=buffer.buf)
+            out[first:last] = images[:last - first]
+            del images  # the buffer cannot close while a view of it lives
+        return out
+
+    def _render_round(self, fields: dict[str, np.ndarray], first: int, last: int,
+                      buffer: shared_memory.SharedMemory, rows: int) -> None:
+        """States ``first:last`` into rows ``0:last - first`` of ``buffer``."""
+        chunk = max(1, min(MAX_CHUNK, -(-(last - first) // (4 * self.workers))))
+        starts = list(range(first, last, chunk))[::-1]  # popped from the end: in order
         connections = self._workers.connections
-        busy: dict[int, int] = {}
+        busy: set[int] = set()
 
         def send(index: int) -> None:
             start = starts.pop()
-            part = {k: v[start:start + chunk] for k, v in fields.items()}
-            connections[index].send(("render", buffer.name, capacity, start, part))
-            busy[index] = start
+            stop = min(last, start + chunk)
+            part = {k: v[start:stop] for k, v in fields.items()}
+            self._send(index, ("render", buffer.name, rows, start - first, part))
+            busy.add(index)
 
         for index in range(min(self.workers, len(starts))):
             send(index)
@@ -555,14 +605,9 @@ class ViewPool:
                 kind, payload = self._receive(index)
                 if kind == "error":
                     _raise_worker_error(index, payload)
-                del busy[index]
+                busy.discard(index)
                 if starts:
                     send(index)
-        shape = (capacity, len(self.cameras), self.height, self.width, 3)
-        images = np.ndarray(shape, np.uint8, buffer=buffer.buf)
-        out = images[:count].copy()
-        del images  # the buffer cannot close while a view of it lives
-        return out
 
     def close(self) -> None:
         """Stop the workers (or free this process's GL context) and the shared buffer."""
