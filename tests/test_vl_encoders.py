@@ -291,6 +291,13 @@ def test_bad_directories_are_clear_errors(tiny_dirs, tmp_path, no_network):
         make_encoder(f"hf:{no_tokenizer}")
     _one_line_error(excinfo)
 
+    corrupt = shutil.copytree(tiny_dirs["siglip"], tmp_path / "corrupt")
+    weights = (corrupt / "model.safetensors").read_bytes()
+    (corrupt / "model.safetensors").write_bytes(weights[: len(weights) // 2])
+    with pytest.raises(OSError, match="cannot load the model from") as excinfo:
+        make_encoder(f"hf:{corrupt}")
+    _one_line_error(excinfo)
+
     no_processor = shutil.copytree(tiny_dirs["siglip"], tmp_path / "no_processor")
     os.remove(no_processor / "preprocessor_config.json")
     with pytest.raises(OSError, match="cannot load the image processor from") as excinfo:

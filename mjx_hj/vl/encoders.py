@@ -366,12 +366,26 @@ def _offline_transformers():
     return torch, transformers
 
 
+_NEEDED_FILES = {
+    "tokenizer": "tokenizer.json or tokenizer.model, with tokenizer_config.json",
+    "image processor": "preprocessor_config.json",
+    "model": "config.json and *.safetensors / *.bin weights",
+}
+
+
 def _load_part(what: str, directory: str, loader, **kwargs):
+    """``loader(directory, local_files_only=True)``; a missing or corrupt file becomes one
+    OSError line naming the part, the directory and the files it needs."""
+    from safetensors import SafetensorError
+
     try:
         return loader(directory, local_files_only=True, **kwargs)
-    except (OSError, ValueError, EnvironmentError) as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise OSError(f"cannot load the {what} from {directory}: {first}") from err
+    except (OSError, ValueError, KeyError, RuntimeError, SafetensorError) as err:
+        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+        first = lines[0].rstrip(": ") if lines else type(err).__name__
+        raise OSError(
+            f"cannot load the {what} from {directory} (needs {_NEEDED_FILES[what]}): {first}"
+        ) from err
 
 
 class HFEncoder(Encoder):
