@@ -21,7 +21,7 @@ import traceback
 import mjx_hj  # noqa: F401  (sets XLA flags before jax loads)
 from mjx_hj.errors import EXPECTED, one_line
 
-ROOMS = ("mjx_hj.envs.cli", "mjx_hj.train.cli", "mjx_hj.eval.cli")
+ROOMS = ("mjx_hj.envs.cli", "mjx_hj.train.cli", "mjx_hj.eval.cli", "mjx_hj.vl.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,676 @@
+"""Latent datasets for training VL filters offline: MJX behaviour-mixture transitions, rendered, encoded and stored as float16 shards (``mjx-hj latents``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import time
+import types
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mjx_hj import validation
+
+FORMAT = "mjx-hj latents v1"
+METADATA = "latents.json"
+LATENT_POOLINGS = ("mean", "tokens")  # "tokens": the whole sequence, for attention pooling
+RECOVERIES = ("shipped", "none")  # "shipped": checkpoints/<task>/general gives the recoveries
+SHIPPED_ROOT = Path(__file__).resolve().parents[2] / "checkpoints"
+SHARD_FILES = "files.json"  # inside a shard: sha256 of each array file (the shard's own record)
+TMP_SUFFIX = ".tmp"
+# The Panda's joint speed limits (rad/s, Franka's datasheet: joints 1-4 2.175, 5-7 2.61): the
+# scale of qdot in the encoder's robot state.
+PANDA_JOINT_SPEED = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
+# Fields of a build's config that do not change any shard's content (resume may change them).
+_NOT_IDENTITY = ("transitions",)
+NO_CONSTRAINT_TEXT = "none"  # a code naming no target (possible mid-episode on Stack Blocks)
+
+
+def _train_default(name: str) -> float:
+    from mjx_hj.train.config import TrainConfig
+
+    return getattr(TrainConfig, name)
+
+
+@dataclasses.dataclass(frozen=True)
+class LatentBuildConfig:
+    """What a latent build collects; every field but ``transitions`` fixes the shards' content.
+
+    A *segment* is ``num_envs`` environments reset together and run for ``steps`` control
+    steps (episodes that end restart, as in the learner); a shard holds
+    ``shard_size / (num_envs * steps)`` segments. ``transitions`` is rounded up to whole
+    shards. Behaviour (per environment, drawn at every episode start, as the learner's
+    mixture with the shipped GT filter in the place of the learner's actor and critic):
+    ``behaviour_nominal`` noisy nominal, ``behaviour_actor`` samples of the shipped filter's
+    actor, the rest the noisy nominal through the deployed shipped filter
+    (:func:`mjx_hj.safety_filter.from_trained`, the task's preset); ``recovery="none"`` (or
+    a task with no shipped filter): the noisy nominal only.
+    """
+
+    task: str = "safe_grab"
+    encoder: str = "gt"
+    pooling: str = "mean"
+    transitions: int = 20_000
+    shard_size: int = 12_800
+    num_envs: int = 64
+    steps: int = 200  # covers the longest episode (Stack Blocks, 200 steps) in one segment
+    behaviour_nominal: float = dataclasses.field(default_factory=lambda: _train_default("behaviour_nominal"))
+    behaviour_actor: float = dataclasses.field(default_factory=lambda: _train_default("behaviour_actor"))
+    exploration_noise: float = dataclasses.field(default_factory=lambda: _train_default("exploration_noise"))
+    recovery: str = "shipped"
+    image_size: int = 224
+    multisamples: int = 0  # views.VIEW_MULTISAMPLES (off: anti-aliasing doubles CPU frame cost)
+    encode_batch: int = 256  # rows per encoder call: fixed, so latents never depend on workers
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        from mjx_hj.envs import canonical_name
+        from mjx_hj.envs.render import MAX_MULTISAMPLES
+        from mjx_hj.envs.views import MAX_IMAGE_SIZE
+
+        object.__setattr__(self, "task", canonical_name(self.task))
+        if not isinstance(self.encoder, str) or not self.encoder.strip():
+            raise ValueError(f"encoder={self.encoder!r}: give an encoder spec (gt, hf:<dir>, default)")
+        if self.pooling not in LATENT_POOLINGS:
+            raise ValueError(f"pooling={self.pooling!r} is not one of {list(LATENT_POOLINGS)}")
+        if self.recovery not in RECOVERIES:
+            raise ValueError(f"recovery={self.recovery!r} is not one of {list(RECOVERIES)}")
+        validation.integer("transitions", self.transitions, 1)
+        validation.integer("num_envs", self.num_envs, 1)
+        validation.integer("steps", self.steps, 1)
+        validation.integer("shard_size", self.shard_size, 1)
+        if self.shard_size % self.segment_size:
+            raise ValueError(
+                f"shard_size={self.shard_size} must be a multiple of num_envs x steps = "
+                f"{self.num_envs} x {self.steps} = {self.segment_size} (whole segments per shard)")
+        validation.in_range("behaviour_nominal", self.behaviour_nominal, 0.0, 1.0)
+        validation.in_range("behaviour_actor", self.behaviour_actor, 0.0, 1.0)
+        if self.behaviour_nominal + self.behaviour_actor > 1.0 + 1e-9:
+            raise ValueError(f"behaviour_nominal + behaviour_actor = "
+                             f"{self.behaviour_nominal + self.behaviour_actor} exceeds 1")
+        validation.in_range("exploration_noise", self.exploration_noise, 0.0, 1e6)
+        validation.integer("image_size", self.image_size, 1, MAX_IMAGE_SIZE)
+        validation.integer("multisamples", self.multisamples, 0, MAX_MULTISAMPLES)
+        validation.integer("encode_batch", self.encode_batch, 1)
+        validation.seed("seed", self.seed)
+
+    @property
+    def segment_size(self) -> int:
+        return self.num_envs * self.steps
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.transitions // self.shard_size)
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that fix the shards' content (all but ``transitions``)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if k not in _NOT_IDENTITY}
+
+
+# ---- pieces ------------------------------------------------------------------------------------
+
+def shipped_filter_path(task: str) -> Path:
+    """Where the shipped General GT filter of ``task`` lives (it may not exist)."""
+    return SHIPPED_ROOT / task / "general"
+
+
+def normalised_robot_state(env: Any, obs: np.ndarray) -> np.ndarray:
+    """The encoder's robot state: the 23-D prefix of the GT observation of a Panda task
+    (``[q(7), qdot(7), tcp_pos(3), tcp_quat(4), fingers(2)]``, envs/manipulation.py) mapped to
+    [-1, 1] by fixed, task-config-only scales: q by the arm's joint ranges, qdot by the Panda's
+    joint speed limits (:data:`PANDA_JOINT_SPEED`), tcp_pos by the task's TCP workspace box
+    (:func:`mjx_hj.envs.views.tcp_workspace`), the unit quaternion as it is, each finger by
+    [0, FINGER_OPEN]; then clipped to [-1, 1]. Non-finite entries stay non-finite (the
+    encoder makes NaN latents of them, which filters treat as unsafe)."""
+    from mjx_hj.envs.manipulation import ROBOT_STATE_SIZE
+    from mjx_hj.envs.robot import FINGER_OPEN
+    from mjx_hj.envs.views import tcp_workspace
+
+    obs = np.asarray(obs, np.float32)
+    state = obs[:, :ROBOT_STATE_SIZE]
+    low, high = np.asarray(env.scene.arm_ranges, np.float32).T
+    box = tcp_workspace(env)
+
+    def unit(x, lo, hi):
+        return 2.0 * (x - lo) / (hi - lo) - 1.0
+
+    parts = [
+        unit(state[:, 0:7], low, high),
+        state[:, 7:14] / np.asarray(PANDA_JOINT_SPEED, np.float32),
+        unit(state[:, 14:17], box.low.astype(np.float32), box.high.astype(np.float32)),
+        state[:, 17:21],
+        unit(state[:, 21:23], 0.0, FINGER_OPEN),
+    ]
+    with np.errstate(invalid="ignore"):
+        return np.clip(np.concatenate(parts, axis=1), -1.0, 1.0).astype(np.float32)
+
+
+class ConstraintTexts:
+    """Constraint text of each row's multi-hot (the GT observation's last ``constraint_size``
+    entries), cached per code."""
+
+    def __init__(self, env: Any, task: str):
+        self.size, self.task, self._cache = int(env.constraint_size), task, {}
+
+    def __call__(self, obs: np.ndarray) -> list[str]:
+        from mjx_hj.constraints import from_multi_hot
+
+        codes = np.asarray(obs)[:, -self.size:] > 0.5
+        texts = []
+        for code in codes:
+            key = code.tobytes()
+            if key not in self._cache:
+                self._cache[key] = (from_multi_hot(code.astype(np.float32), self.task).text()
+                                    if code.any() else NO_CONSTRAINT_TEXT)
+            texts.append(self._cache[key])
+        return texts
+
+
+class Behaviour:
+    """One jitted segment of the behaviour mixture (compiled once per env and settings,
+    reused across shards and builds): ``segment(key)`` -> host arrays ``[steps, N, ...]``."""
+
+    def __init__(self, env: Any, config: LatentBuildConfig):
+        import jax
+        import jax.numpy as jnp
+
+        from mjx_hj.envs.base import reset_where_done
+        from mjx_hj.safety_filter import from_trained, pass_through
+        from mjx_hj.train.config import TrainConfig
+        from mjx_hj.train.loop import ACTOR, FILTERED, NOMINAL, draw_modes
+
+        self.env, n, steps = env, config.num_envs, config.steps
+        path = shipped_filter_path(config.task)
+        self.filter_path = None
+        if config.recovery == "shipped" and (path / "spec.json").is_file():
+            self.filter_path = path
+        if self.filter_path is not None:
+            from mjx_hj.trained import load
+
+            trained = load(path, task=config.task, obs_mode="gt", kind="general")
+            self.filter_params_sha256 = trained.spec.params_sha256
+            safety = from_trained(trained)
+            self.mixture = "shipped"
+            self.mixture_note = f"learner's mixture, recoveries from the shipped GT filter {path.parent.name}/{path.name}"
+        else:
+            trained = safety = None
+            self.filter_params_sha256 = None
+            self.mixture = "nominal-only"
+            self.mixture_note = ("noisy nominal only: " + ("--recovery none" if config.recovery == "none"
+                                 else f"no shipped filter at {path}"))
+        hyper = TrainConfig(behaviour_nominal=config.behaviour_nominal,
+                            behaviour_actor=config.behaviour_actor,
+                            exploration_noise=config.exploration_noise).hyper(env.action_size)
+        passthrough = tuple(env.filter_passthrough)
+        example = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+        self.flag_names = tuple(sorted(k for k in example.info if k != "truncated"))
+
+        def modes(key):
+            if trained is None:
+                return jnp.full((n,), NOMINAL, jnp.int32)
+            return draw_modes(key, n, hyper)
+
+        def act(state, mode, key):
+            k_noise, k_actor, k_filter = jax.random.split(key, 3)
+            nominal = jax.vmap(env.nominal_action)(state)
+            noisy = jnp.clip(nominal + hyper.exploration_noise * jax.random.normal(k_noise, nominal.shape), -1, 1)
+            if trained is None:
+                return noisy, nominal
+            sampled = pass_through(trained.sample_actions(state.obs, k_actor, 1)[0], nominal, passthrough)
+            may_act = state.info.get("filter_may_act", jnp.ones_like(state.h))
+            filtered = safety.batch(state.obs, noisy, jax.random.split(k_filter, n), may_act).action
+            action = jnp.where((mode == ACTOR)[:, None], sampled,
+                               jnp.where((mode == FILTERED)[:, None], filtered, noisy))
+            return jnp.where((may_act > 0.5)[:, None], action, noisy), nominal
+
+        def segment(key):
+            k_reset, k_mode, k_run = jax.random.split(key, 3)
+            state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+
+            def step(carry, key):
+                state, mode = carry
+                k_act, k_mode, k_reset = jax.random.split(key, 3)
+                action, nominal = act(state, mode, k_act)
+                nxt = jax.vmap(env.step)(state, action)
+                physics = state.data["physics"]
+                row = {
+                    "obs": state.obs, "action": action, "a_nom": nominal, "h": state.h,
+                    "next_h": nxt.h, "done": nxt.done,
+                    "truncated": nxt.info.get("truncated", jnp.zeros_like(nxt.done)),
+                    "flags": jnp.stack([state.info[k].astype(jnp.float32) for k in self.flag_names], -1),
+                    "qpos": physics.qpos, "qvel": physics.qvel, "act": physics.act,
+                    "mocap_pos": physics.mocap_pos, "mocap_quat": physics.mocap_quat,
+                    "time": physics.time,
+                }
+                mode = jnp.where(nxt.done > 0.5, modes(k_mode), mode)
+                nxt = reset_where_done(env, nxt, jax.random.split(k_reset, n))
+                return (nxt, mode), row
+
+            _, rows = jax.lax.scan(step, (state, modes(k_mode)), jax.random.split(k_run, steps))
+            return rows
+
+        start = time.perf_counter()
+        # Compiled ahead of time, once: every shard (and every build in this process) reuses it.
+        self._segment = jax.jit(segment).lower(jax.random.PRNGKey(0)).compile()
+        self.compile_s = time.perf_counter() - start
+
+    def segment(self, key) -> dict[str, np.ndarray]:
+        import jax
+
+        return {k: np.asarray(v) for k, v in jax.device_get(self._segment(key)).items()}
+
+
+_BEHAVIOURS: dict[tuple, Behaviour] = {}
+
+
+def behaviour_for(env: Any, config: LatentBuildConfig) -> Behaviour:
+    """The compiled behaviour of (task, batch shape, mixture), built once per process."""
+    key = (config.task, config.num_envs, config.steps, config.behaviour_nominal,
+           config.behaviour_actor, config.exploration_noise, config.recovery)
+    if key not in _BEHAVIOURS:
+        _BEHAVIOURS[key] = Behaviour(env, config)
+    return _BEHAVIOURS[key]
+
+
+def segment_key(seed: int, shard: int, segment: int):
+    """``fold_in(fold_in(PRNGKey(seed), shard), segment)``: a shard's content depends only on
+    the config and its index."""
+    import jax
+
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), shard), segment)
+
+
+def next_indices(done: np.ndarray) -> np.ndarray:
+    """``next_index`` of rows ``t * N + e`` of a ``[steps, N]`` segment: the row of the same
+    env's next step, -1 at the segment's last step or where the step ended its episode."""
+    steps, n = done.shape
+    rows = np.arange(steps * n, dtype=np.int64).reshape(steps, n)
+    nxt = np.where((done <= 0.5), rows + n, -1)
+    nxt[-1] = -1
+    return nxt.reshape(-1)
+
+
+# ---- files --------------------------------------------------------------------------------------
+
+def shard_name(index: int) -> str:
+    return f"shard_{index:05d}"
+
+
+def _sha256_file(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 24), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _write_json_atomic(path: Path, value: Any) -> None:
+    tmp = path.with_name(path.name + TMP_SUFFIX)
+    with open(tmp, "w") as f:
+        json.dump(value, f, indent=1, sort_keys=True)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def verify_shard(directory: Path) -> str | None:
+    """The shard's sha256 (of its ``files.json``) when every file matches its recorded hash,
+    else None."""
+    record = directory / SHARD_FILES
+    if not record.is_file():
+        return None
+    try:
+        files = json.loads(record.read_text())
+    except json.JSONDecodeError:
+        return None
+    for name, expected in files.items():
+        path = directory / name
+        if not path.is_file() or _sha256_file(path) != expected:
+            return None
+    return hashlib.sha256(record.read_bytes()).hexdigest()
+
+
+class _ShardWriter:
+    """Arrays of one shard written row-block by row-block into ``.npy`` files (memory-mapped,
+    so token shards never sit in memory whole) in a temp directory, renamed when complete."""
+
+    def __init__(self, final: Path, rows: int, layout: dict[str, tuple[tuple[int, ...], str]]):
+        self.final, self.tmp = final, final.with_name(final.name + TMP_SUFFIX)
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)  # a partial shard of an interrupted build
+        self.tmp.mkdir()
+        self.arrays = {
+            name: np.lib.format.open_memmap(self.tmp / f"{name}.npy", "w+", np.dtype(dtype), (rows, *shape))
+            for name, (shape, dtype) in layout.items()
+        }
+
+    def put(self, name: str, start: int, values: np.ndarray) -> None:
+        self.arrays[name][start:start + len(values)] = values
+
+    def finish(self) -> str:
+        files = {}
+        for name, array in self.arrays.items():
+            array.flush()
+            files[f"{name}.npy"] = None
+        self.arrays.clear()
+        for name in files:
+            files[name] = _sha256_file(self.tmp / name)
+        (self.tmp / SHARD_FILES).write_text(json.dumps(files, indent=1, sort_keys=True))
+        digest = hashlib.sha256((self.tmp / SHARD_FILES).read_bytes()).hexdigest()
+        os.rename(self.tmp, self.final)
+        return digest
+
+
+# ---- the build ----------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class ShardReport:
+    """What building one shard cost (seconds) and gave."""
+
+    index: int
+    rows: int
+    physics_s: float
+    render_s: float
+    encode_s: float
+    write_s: float
+    skipped: bool = False  # already finished: not rewritten
+    sha256: str = ""
+
+    @property
+    def total_s(self) -> float:
+        return self.physics_s + self.render_s + self.encode_s + self.write_s
+
+
+@dataclasses.dataclass
+class BuildReport:
+    out_dir: Path
+    metadata: dict[str, Any]
+    shards: list[ShardReport]
+    startup_s: float  # env, encoder, view workers, and the physics compile (first segment)
+
+    def totals(self) -> dict[str, float]:
+        built = [s for s in self.shards if not s.skipped]
+        return {k: sum(getattr(s, k) for s in built) for k in ("physics_s", "render_s", "encode_s", "write_s")}
+
+    @property
+    def built_rows(self) -> int:
+        return sum(s.rows for s in self.shards if not s.skipped)
+
+
+def _pooled_bytes(obs_size: int, action_size: int, flags: int, token_dim: int, num_tokens: int) -> dict[str, int]:
+    """Bytes per transition of each array: float16 2 bytes an entry; next_index int64;
+    token masks bool."""
+    rest = 2 * (obs_size + 2 * action_size + 4 + flags) + 8  # obs, action, a_nom, h, next_h, done, truncated, flags; next_index
+    return {
+        "pooled": rest + 2 * token_dim,
+        "tokens": rest + 2 * num_tokens * token_dim + num_tokens,  # + the bool mask
+        "rest": rest,
+    }
+
+
+def _layout(config: LatentBuildConfig, env: Any, encoder: Any, num_views: int, flags: int) -> dict:
+    f16 = "float16"
+    layout = {
+        "obs": ((env.observation_size,), f16), "action": ((env.action_size,), f16),
+        "a_nom": ((env.action_size,), f16), "h": ((), f16), "next_h": ((), f16),
+        "done": ((), f16), "truncated": ((), f16), "flags": ((flags,), f16),
+        "next_index": ((), "int64"),
+    }
+    if config.pooling == "mean":
+        layout["latent"] = ((encoder.token_dim,), f16)
+    else:
+        layout["latent"] = ((encoder.num_tokens(num_views), encoder.token_dim), f16)
+        layout["latent_mask"] = ((encoder.num_tokens(num_views),), "bool")
+    return layout
+
+
+def _make_encoder(spec: str, env: Any) -> Any:
+    from mjx_hj.vl.encoders import make_encoder
+
+    if spec.strip() == "gt":
+        return make_encoder("gt", observation_size=env.observation_size)
+    return make_encoder(spec)
+
+
+def _encoder_input(encoder: Any, env: Any, obs: np.ndarray) -> np.ndarray:
+    """``gt`` takes the GT observation itself; image encoders take the normalised robot state."""
+    return np.asarray(obs, np.float32) if not encoder.needs_views else normalised_robot_state(env, obs)
+
+
+def _check_existing(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
+    path = out / METADATA
+    if not path.exists():
+        return None
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err}); it is not a latent dataset this can resume") from err
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a {FORMAT!r} metadata file")
+    stored = meta.get("identity", {})
+    differ = [f"{k}: existing {stored.get(k)!r}, asked {v!r}" for k, v in identity.items() if stored.get(k) != v]
+    differ += [f"{k}: existing {stored[k]!r}, asked none" for k in stored if k not in identity]
+    if differ:
+        raise ValueError(f"{out} holds a latent build with another config ({'; '.join(differ)}): "
+                         "use another --out, or the same settings to resume it")
+    return meta
+
+
+def build_latents(
+    config: LatentBuildConfig,
+    out_dir: str | os.PathLike,
+    workers: int | None = None,
+    progress: Callable[[str, dict[str, Any]], None] | None = None,
+) -> BuildReport:
+    """Build (or resume) the latent dataset of ``config`` in ``out_dir``.
+
+    Shard ``i`` runs ``shard_size / (num_envs * steps)`` segments, segment ``j`` from
+    :func:`segment_key` ``(seed, i, j)``, renders :data:`~mjx_hj.envs.render.FILTER_VIEWS` of
+    every row's state with one :class:`~mjx_hj.envs.views.ViewPool` of ``workers`` processes,
+    encodes them in fixed batches of ``encode_batch`` (text: the row's constraint text; robot
+    state: :func:`normalised_robot_state`, or the GT observation for ``gt``), pools (mean) or
+    keeps the tokens, and writes float16 arrays. Finished shards (recorded, hash-matching) are
+    skipped, a partial temp shard is discarded, a different config is a ValueError. The
+    metadata (``latents.json``) is rewritten atomically after every shard. ``progress(event,
+    info)`` is called with ``"chunk"`` (rows encoded so far in a shard) and ``"shard"``.
+    """
+    from mjx_hj import envs as registry
+    from mjx_hj.envs import render
+    from mjx_hj.envs.views import ViewPool
+    from mjx_hj.vl.pooling import mean_pool
+
+    start = time.perf_counter()
+    out = Path(out_dir)
+    env = registry.make(config.task)
+    if env.mj_model is None:
+        raise ValueError(f"task {config.task!r} has no MuJoCo model to render; latent datasets need a Panda task")
+    encoder = _make_encoder(config.encoder, env)
+    identity = {**config.identity(), "encoder_id": encoder.encoder_id, "weights_hash": encoder.weights_hash}
+    existing = _check_existing(out, identity) if out.exists() else None
+    out.mkdir(parents=True, exist_ok=True)
+    behaviour = behaviour_for(env, config)
+    cameras = render.FILTER_VIEWS
+    num_views = len(cameras)
+    flags = len(behaviour.flag_names)
+    layout = _layout(config, env, encoder, num_views, flags)
+    texts_of = ConstraintTexts(env, config.task)
+    recorded = {s["index"]: s for s in (existing or {}).get("shards", [])}
+    size = (config.image_size, config.image_size)
+    meta = {
+        "format": FORMAT,
+        "identity": identity,
+        "config": dataclasses.asdict(config),
+        "task": config.task,
+        "encoder": {"spec": config.encoder, "encoder_id": encoder.encoder_id,
+                    "weights_hash": encoder.weights_hash, "token_dim": encoder.token_dim,
+                    "num_tokens": encoder.num_tokens(num_views), "needs_views": encoder.needs_views},
+        "pooling": config.pooling,
+        "render": {"size": list(size), "cameras": list(cameras), "multisamples": config.multisamples,
+                   "gl_backend": os.environ.get("MUJOCO_GL") or "default",
+                   "note": "views are rendered for every row; the gt encoder does not read them"},
+        "behaviour": {"mixture": behaviour.mixture, "note": behaviour.mixture_note,
+                      "filter": None if behaviour.filter_path is None else f"checkpoints/{config.task}/general",
+                      "filter_params_sha256": behaviour.filter_params_sha256,
+                      "behaviour_nominal": config.behaviour_nominal,
+                      "behaviour_actor": config.behaviour_actor,
+                      "exploration_noise": config.exploration_noise},
+        "seeds": {"seed": config.seed,
+                  "segment_key": "fold_in(fold_in(PRNGKey(seed), shard), segment)",
+                  "segments_per_shard": config.shard_size // config.segment_size},
+        "robot_state": ("gt: the GT observation itself" if not encoder.needs_views else
+                        "obs[:23] = [q, qdot, tcp_pos, tcp_quat, fingers] -> [-1, 1]: q by the joint "
+                        "ranges, qdot / Panda joint speed limits, tcp_pos by the task's TCP workspace "
+                        "box, quat as is, fingers by [0, FINGER_OPEN]; clipped"),
+        "rows": "row t * num_envs + e of each segment; segments in order within a shard",
+        "arrays": {k: {"shape": list(s), "dtype": d} for k, (s, d) in layout.items()},
+        "flag_names": list(behaviour.flag_names),
+        "flags_of": "the row's own state s_t (state.info); done/truncated/next_h: of the step's result",
+        "bytes_per_transition": _pooled_bytes(env.observation_size, env.action_size, flags,
+                                              encoder.token_dim, encoder.num_tokens(num_views)),
+        "shard_size": config.shard_size,
+        "shards": [],
+    }
+    meta["bytes_per_transition"]["this"] = meta["bytes_per_transition"][
+        "pooled" if config.pooling == "mean" else "tokens"]
+    shards: list[ShardReport] = []
+    pool = ViewPool(env, cameras, *size, workers=workers, multisamples=config.multisamples)
+    startup_s = time.perf_counter() - start
+    try:
+        for index in range(config.num_shards):
+            final = out / shard_name(index)
+            if final.exists():
+                digest = verify_shard(final)
+                if digest is None:
+                    raise OSError(f"{final} is a finished shard whose files do not match their "
+                                  f"hashes ({SHARD_FILES}); it is not rewritten: delete it to rebuild it")
+                if index in recorded and recorded[index]["sha256"] != digest:
+                    raise OSError(f"{final} does not match the sha256 in {out / METADATA}; delete it to rebuild it")
+                entry = recorded.get(index) or {"index": index, "name": final.name,
+                                                "rows": config.shard_size, "sha256": digest}
+                meta["shards"].append(entry)
+                shards.append(ShardReport(index, config.shard_size, 0, 0, 0, 0, skipped=True))
+                continue
+            report = _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index,
+                                  final, mean_pool, progress)
+            shards.append(report)
+            meta["shards"].append({"index": index, "name": final.name, "rows": report.rows,
+                                   "sha256": report.sha256, "seconds": {
+                                       "physics": round(report.physics_s, 3),
+                                       "render": round(report.render_s, 3),
+                                       "encode": round(report.encode_s, 3),
+                                       "write": round(report.write_s, 3)}})
+            _finish_meta(meta, out)
+            if progress is not None:
+                progress("shard", {"report": report, "of": config.num_shards})
+        _finish_meta(meta, out)
+    finally:
+        pool.close()
+    return BuildReport(out, meta, shards, startup_s)
+
+
+def _finish_meta(meta: dict[str, Any], out: Path) -> None:
+    meta["shards"].sort(key=lambda s: s["index"])
+    meta["transitions_written"] = sum(s["rows"] for s in meta["shards"])
+    _write_json_atomic(out / METADATA, meta)
+
+
+def _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index, final,
+                 mean_pool, progress) -> ShardReport:
+    physics_s = render_s = encode_s = write_s = 0.0
+    writer = _ShardWriter(final, config.shard_size, layout)
+    seg_rows = config.segment_size
+    for j in range(config.shard_size // seg_rows):
+        t0 = time.perf_counter()
+        rows = behaviour.segment(segment_key(config.seed, index, j))
+        flat = {k: v.reshape(seg_rows, *v.shape[2:]) for k, v in rows.items()}
+        base = j * seg_rows
+        physics_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        links = next_indices(rows["done"])
+        links = np.where(links >= 0, links + base, -1)
+        for name in ("obs", "action", "a_nom", "h", "next_h", "done", "truncated", "flags"):
+            writer.put(name, base, flat[name].astype(np.float16))
+        writer.put("next_index", base, links)
+        write_s += time.perf_counter() - t0
+        for first in range(0, seg_rows, config.encode_batch):
+            last = min(seg_rows, first + config.encode_batch)
+            t0 = time.perf_counter()
+            state = types.SimpleNamespace(**{k: flat[k][first:last] for k in
+                                             ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "time")})
+            views = pool.render(state)
+            render_s += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            obs = flat["obs"][first:last]
+            latents = encoder.encode(views, texts_of(obs), _encoder_input(encoder, env, obs))
+            if config.pooling == "mean":
+                latent = np.asarray(mean_pool(latents.tokens, latents.mask))
+            else:
+                latent = latents.tokens
+            encode_s += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            writer.put("latent", base + first, latent.astype(np.float16))
+            if config.pooling == "tokens":
+                writer.put("latent_mask", base + first, latents.mask)
+            write_s += time.perf_counter() - t0
+            if progress is not None:
+                progress("chunk", {"shard": index, "rows": base + last, "of": config.shard_size})
+    t0 = time.perf_counter()
+    digest = writer.finish()
+    write_s += time.perf_counter() - t0
+    return ShardReport(index, config.shard_size, physics_s, render_s, encode_s, write_s, sha256=digest)
+
+
+# ---- reading ------------------------------------------------------------------------------------
+
+class LatentDataset:
+    """A latent dataset on disk: ``metadata``, ``len()`` transitions, :meth:`shard` (memory-
+    mapped arrays of one shard, loaded on demand) and :meth:`arrays` (all shards concatenated
+    in memory: for small sets). ``next_index`` is per shard (a row of the same shard)."""
+
+    def __init__(self, directory: str | os.PathLike):
+        self.directory = Path(directory)
+        path = self.directory / METADATA
+        if not path.is_file():
+            raise FileNotFoundError(f"no latent dataset at {self.directory} (no {METADATA})")
+        try:
+            self.metadata = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path} is not valid JSON: {err}") from err
+        if self.metadata.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a {FORMAT!r} metadata file")
+        self.shards = self.metadata["shards"]
+
+    def __len__(self) -> int:
+        return sum(s["rows"] for s in self.shards)
+
+    def shard(self, i: int) -> dict[str, np.ndarray]:
+        """The arrays of shard ``i`` (position in the shard list), memory-mapped read-only."""
+        if not 0 <= i < len(self.shards):
+            raise ValueError(f"shard {i} out of range [0, {len(self.shards)})")
+        directory = self.directory / self.shards[i]["name"]
+        names = self.metadata["arrays"]
+        return {k: np.load(directory / f"{k}.npy", mmap_mode="r") for k in names}
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every array over all shards, concatenated in memory; ``next_index`` is offset to
+        index the concatenation (-1 stays -1)."""
+        parts = [self.shard(i) for i in range(len(self.shards))]
+        out = {}
+        for name in self.metadata["arrays"]:
+            if name == "next_index":
+                offsets = np.cumsum([0] + [len(p[name]) for p in parts[:-1]])
+                out[name] = np.concatenate([np.where(p[name] >= 0, p[name] + o, -1) for p, o in zip(parts, offsets)])
+            else:
+                out[name] = np.concatenate([np.asarray(p[name]) for p in parts])
+        return out
+
+
+def open_latents(directory: str | os.PathLike) -> LatentDataset:
+    """The latent dataset in ``directory`` (see :class:`LatentDataset`)."""
+    return LatentDataset(directory)
