@@ -1,0 +1,175 @@
+"""mjx_hj.vl.latents: latent dataset builds (Safe Grab at 32x32, 4 envs x 4 steps, 2 shards).
+
+One compiled behaviour segment (real MJX physics with the shipped GT filter) is shared by every
+build here (module-scoped), and views render in this process (workers 0), so the file pays
+one Safe Grab compile. The interrupted build is a real interruption inside the second shard
+(the progress callback raises while its temp files are half written), then resumed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import mjx_hj  # noqa: F401  (sets XLA flags before jax)
+import numpy as np
+import pytest
+
+from mjx_hj.cli import main
+from mjx_hj.vl.latents import (METADATA, LatentBuildConfig, build_latents, open_latents,
+                               shard_name)
+
+SMALL = dict(task="safe_grab", transitions=32, shard_size=16, num_envs=4, steps=4, image_size=32)
+
+
+def npy_files(directory) -> dict[str, bytes]:
+    out = {}
+    for shard in sorted(p for p in os.listdir(directory) if p.startswith("shard_")):
+        for name in sorted(os.listdir(os.path.join(directory, shard))):
+            with open(os.path.join(directory, shard, name), "rb") as f:
+                out[f"{shard}/{name}"] = f.read()
+    return out
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("latents") / "whole"
+    report = build_latents(LatentBuildConfig(**SMALL), out, workers=0)
+    return out, report
+
+
+def test_shards_shapes_and_dtypes(built):
+    out, report = built
+    data = open_latents(out)
+    assert len(data) == 32 and len(data.shards) == 2
+    shard = data.shard(0)
+    obs_size = shard["obs"].shape[1]
+    assert shard["latent"].shape == (16, obs_size) and shard["latent"].dtype == np.float16
+    for name in ("obs", "action", "a_nom", "h", "next_h", "done", "truncated", "flags"):
+        assert shard[name].dtype == np.float16, name
+        assert len(shard[name]) == 16
+    assert shard["action"].shape == (16, 7) and shard["flags"].shape == (16, 4)
+    assert shard["next_index"].dtype == np.int64
+    # gt: the latent is the GT observation (mean of one token)
+    np.testing.assert_array_equal(shard["latent"], shard["obs"])
+    assert np.all(np.abs(shard["action"].astype(np.float32)) <= 1.0)
+    # the two shards come from different keys
+    assert not np.array_equal(data.shard(0)["obs"], data.shard(1)["obs"])
+    assert report.built_rows == 32 and all(not s.skipped for s in report.shards)
+
+
+def test_next_index_follows_done_and_segments(built):
+    out, _ = built
+    data = open_latents(out)
+    for i in range(2):
+        s = data.shard(i)
+        nxt, done = s["next_index"], s["done"]
+        rows = np.arange(16)
+        last_step = rows >= 12  # t == steps - 1 (row t * num_envs + e)
+        assert np.all(nxt[last_step | (done > 0.5)] == -1)
+        linked = nxt >= 0
+        assert np.all(nxt[linked] == rows[linked] + 4)  # same env, next step
+        assert np.all(linked == (~last_step & (done <= 0.5)))
+        # the next row's state is the step's result: its h is the row's next_h
+        np.testing.assert_array_equal(s["h"][nxt[linked]], s["next_h"][linked])
+    whole = data.arrays()
+    assert np.all(whole["next_index"][16:][whole["next_index"][16:] >= 0] >= 16)
+
+
+def test_metadata_complete(built):
+    out, _ = built
+    meta = json.loads((out / METADATA).read_text())
+    assert meta["encoder"]["encoder_id"] == "gt" and meta["encoder"]["weights_hash"] == "none"
+    assert meta["render"]["size"] == [32, 32] and meta["render"]["cameras"] == ["agentview", "wristview"]
+    assert meta["render"]["multisamples"] == 0 and meta["render"]["gl_backend"]
+    assert meta["seeds"]["seed"] == 0 and "fold_in" in meta["seeds"]["segment_key"]
+    assert meta["behaviour"]["mixture"] == "shipped" and meta["behaviour"]["filter_params_sha256"]
+    assert meta["config"]["num_envs"] == 4 and meta["pooling"] == "mean"
+    assert [s["name"] for s in meta["shards"]] == [shard_name(0), shard_name(1)]
+    assert all(len(s["sha256"]) == 64 for s in meta["shards"])
+    assert meta["transitions_written"] == 32
+    per = meta["bytes_per_transition"]
+    assert per["pooled"] == per["rest"] + 2 * 57 and per["this"] == per["pooled"]
+
+
+def test_interrupted_build_resumes_to_the_same_files(built, tmp_path):
+    whole, _ = built
+    out = tmp_path / "resumed"
+
+    def interrupt_in_second_shard(event, info):
+        if event == "chunk" and info["shard"] == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        build_latents(LatentBuildConfig(**SMALL), out, workers=0, progress=interrupt_in_second_shard)
+    assert (out / shard_name(0)).is_dir() and (out / (shard_name(1) + ".tmp")).is_dir()
+    assert not (out / shard_name(1)).exists()
+    first = os.stat(out / shard_name(0) / "obs.npy")
+    report = build_latents(LatentBuildConfig(**SMALL), out, workers=0)
+    assert [s.skipped for s in report.shards] == [True, False]
+    assert not (out / (shard_name(1) + ".tmp")).exists()
+    again = os.stat(out / shard_name(0) / "obs.npy")
+    assert (again.st_ino, again.st_mtime_ns) == (first.st_ino, first.st_mtime_ns)  # not rewritten
+    assert npy_files(out) == npy_files(whole)  # bitwise the uninterrupted build
+    shards = lambda d: json.loads((d / METADATA).read_text())["shards"]  # noqa: E731
+    assert [s["sha256"] for s in shards(out)] == [s["sha256"] for s in shards(whole)]
+    # a finished build run again rewrites nothing
+    report = build_latents(LatentBuildConfig(**SMALL), out, workers=0)
+    assert all(s.skipped for s in report.shards)
+
+
+def test_config_mismatch_and_corrupt_shard_are_clear_errors(built, tmp_path):
+    whole, _ = built
+    with pytest.raises(ValueError, match="seed: existing 0, asked 1"):
+        build_latents(LatentBuildConfig(**{**SMALL, "seed": 1}), whole, workers=0)
+    copy = tmp_path / "copy"
+    shutil.copytree(whole, copy)
+    path = copy / shard_name(1) / "action.npy"
+    raw = bytearray(path.read_bytes())
+    raw[-1] ^= 1
+    path.write_bytes(bytes(raw))
+    with pytest.raises(OSError, match="do not match"):
+        build_latents(LatentBuildConfig(**SMALL), copy, workers=0)
+
+
+def test_hf_tokens_and_pooled(built, tmp_path):
+    pytest.importorskip("torch")
+    pytest.importorskip("transformers")
+    from test_vl_encoders import build_tiny
+
+    from mjx_hj.vl import mean_pool
+
+    whole, _ = built
+    model = build_tiny("siglip", str(tmp_path / "siglip"))
+    one = {**SMALL, "transitions": 16, "encoder": f"hf:{model}"}
+    tokens = build_latents(LatentBuildConfig(**one, pooling="tokens"), tmp_path / "tokens", workers=0)
+    pooled = build_latents(LatentBuildConfig(**one, pooling="mean"), tmp_path / "pooled", workers=0)
+    t, p = open_latents(tmp_path / "tokens").arrays(), open_latents(tmp_path / "pooled").arrays()
+    meta = tokens.metadata
+    num_tokens, dim = meta["encoder"]["num_tokens"], meta["encoder"]["token_dim"]
+    assert (num_tokens, dim) == (2 * 16 + 64, 32)
+    assert t["latent"].shape == (16, num_tokens, dim) and t["latent"].dtype == np.float16
+    assert t["latent_mask"].dtype == np.bool_ and t["latent_mask"][:, :32].all()
+    assert p["latent"].shape == (16, dim) and p["latent"].dtype == np.float16
+    assert np.all(np.isfinite(p["latent"]))
+    expected = np.asarray(mean_pool(t["latent"].astype(np.float32), t["latent_mask"]))
+    np.testing.assert_allclose(p["latent"].astype(np.float32), expected, atol=2e-2, rtol=1e-2)
+    # the same behaviour and seeds as the gt build: the same transitions
+    np.testing.assert_array_equal(t["obs"], open_latents(whole).shard(0)["obs"])
+    per = meta["bytes_per_transition"]
+    assert per["tokens"] - per["pooled"] == 2 * num_tokens * dim + num_tokens - 2 * dim
+    assert meta["encoder"]["weights_hash"] != "none" and meta["encoder"]["encoder_id"] == "hf:siglip:siglip"
+    assert meta["robot_state"].startswith("obs[:23]")
+
+
+@pytest.mark.parametrize("option, message", [
+    (["--pooling", "attention"], "pooling='attention' is not one of ['mean', 'tokens']"),
+    (["--task", "nowhere"], "unknown task 'nowhere'"),
+    (["--transitions", "0"], "transitions=0 is outside"),
+])
+def test_cli_one_line_errors(tmp_path, capsys, option, message):
+    assert main(["latents", "--out", str(tmp_path / "x"), *option]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("mjx-hj latents: error: ") and message in err and "\n" not in err
+    assert not (tmp_path / "x").exists()
