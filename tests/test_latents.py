@@ -173,3 +173,18 @@ def test_cli_one_line_errors(tmp_path, capsys, option, message):
     err = capsys.readouterr().err.strip()
     assert err.startswith("mjx-hj latents: error: ") and message in err and "\n" not in err
     assert not (tmp_path / "x").exists()
+
+
+def test_cli_builds_and_resumes(built, tmp_path, capsys):
+    whole, _ = built
+    out = tmp_path / "cli"
+    args = ["latents", "--task", "safe_grab", "--encoder", "gt", "--transitions", "16", "--shard-size", "16",
+            "--num-envs", "4", "--steps", "4", "--size", "32", "--workers", "0", "--out", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert printed[0].startswith("started in ") and printed[1].startswith("shard 1/1: 16 transitions")
+    assert "physics" in printed[-1] and "render" in printed[-1] and "encode" in printed[-1]
+    assert "bytes/transition 280 (mean; pooled 280, tokens 281)" in printed[-1]
+    assert npy_files(out)[f"{shard_name(0)}/obs.npy"] == npy_files(whole)[f"{shard_name(0)}/obs.npy"]
+    assert main(args) == 0
+    assert "(1 kept from before)" in capsys.readouterr().out

@@ -12,6 +12,7 @@ encoding) and a final summary line with the split and the bytes per transition.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Any
 
@@ -59,8 +60,17 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 0:
         raise ValueError(f"--workers={args.workers} must be >= 0 (0 renders in this process)")
 
+    # On a GPU, jax must not take the memory a torch encoder needs beside it (read when jax's
+    # backend starts, which no earlier part of this command has done).
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
     def progress(event: str, info: dict[str, Any]) -> None:
-        if event != "shard" or args.quiet:
+        if args.quiet:
+            return
+        if event == "start":
+            print(f"started in {info['startup_s']:.1f} s (physics compile {info['compile_s']:.1f} s, "
+                  f"view workers {info['views_start_s']:.1f} s); {info['shards']} shards", flush=True)
+        if event != "shard":
             return
         r = info["report"]
         rate = r.rows / r.total_s if r.total_s else float("inf")

@@ -38,6 +38,12 @@ def _train_default(name: str) -> float:
     return getattr(TrainConfig, name)
 
 
+def _view_multisamples() -> int:
+    from mjx_hj.envs.render import VIEW_MULTISAMPLES
+
+    return VIEW_MULTISAMPLES
+
+
 @dataclasses.dataclass(frozen=True)
 class LatentBuildConfig:
     """What a latent build collects; every field but ``transitions`` fixes the shards' content.
@@ -65,7 +71,7 @@ class LatentBuildConfig:
     exploration_noise: float = dataclasses.field(default_factory=lambda: _train_default("exploration_noise"))
     recovery: str = "shipped"
     image_size: int = 224
-    multisamples: int = 0  # views.VIEW_MULTISAMPLES (off: anti-aliasing doubles CPU frame cost)
+    multisamples: int = dataclasses.field(default_factory=_view_multisamples)  # views' default (off)
     encode_batch: int = 256  # rows per encoder call: fixed, so latents never depend on workers
     seed: int = 0
 
@@ -267,6 +273,7 @@ class Behaviour:
 
 
 _BEHAVIOURS: dict[tuple, Behaviour] = {}
+_MAX_BEHAVIOURS = 4
 
 
 def behaviour_for(env: Any, config: LatentBuildConfig) -> Behaviour:
@@ -274,6 +281,8 @@ def behaviour_for(env: Any, config: LatentBuildConfig) -> Behaviour:
     key = (config.task, config.num_envs, config.steps, config.behaviour_nominal,
            config.behaviour_actor, config.exploration_noise, config.recovery)
     if key not in _BEHAVIOURS:
+        if len(_BEHAVIOURS) >= _MAX_BEHAVIOURS:
+            _BEHAVIOURS.pop(next(iter(_BEHAVIOURS)))
         _BEHAVIOURS[key] = Behaviour(env, config)
     return _BEHAVIOURS[key]
 
@@ -478,7 +487,8 @@ def build_latents(
     keeps the tokens, and writes float16 arrays. Finished shards (recorded, hash-matching) are
     skipped, a partial temp shard is discarded, a different config is a ValueError. The
     metadata (``latents.json``) is rewritten atomically after every shard. ``progress(event,
-    info)`` is called with ``"chunk"`` (rows encoded so far in a shard) and ``"shard"``.
+    info)`` is called with ``"start"`` (startup and compile seconds), ``"chunk"`` (rows
+    encoded so far in a shard) and ``"shard"`` (its :class:`ShardReport`).
     """
     from mjx_hj import envs as registry
     from mjx_hj.envs import render
@@ -541,6 +551,9 @@ def build_latents(
     shards: list[ShardReport] = []
     pool = ViewPool(env, cameras, *size, workers=workers, multisamples=config.multisamples)
     startup_s = time.perf_counter() - start
+    if progress is not None:
+        progress("start", {"startup_s": startup_s, "compile_s": behaviour.compile_s,
+                           "views_start_s": pool.start_s, "shards": config.num_shards})
     try:
         for index in range(config.num_shards):
             final = out / shard_name(index)
@@ -568,6 +581,9 @@ def build_latents(
             _finish_meta(meta, out)
             if progress is not None:
                 progress("shard", {"report": report, "of": config.num_shards})
+        # Shards of an earlier, larger target stay valid and listed (never dropped or rewritten).
+        listed = {s["index"] for s in meta["shards"]}
+        meta["shards"] += [s for i, s in recorded.items() if i not in listed]
         _finish_meta(meta, out)
     finally:
         pool.close()
