@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from mjx_hj import validation
+from mjx_hj import outputs, validation
 
 FORMAT = "mjx-hj latents v1"
 METADATA = "latents.json"
@@ -503,90 +503,93 @@ def build_latents(
     encoder = _make_encoder(config.encoder, env)
     identity = {**config.identity(), "encoder_id": encoder.encoder_id, "weights_hash": encoder.weights_hash}
     existing = _check_existing(out, identity) if out.exists() else None
-    out.mkdir(parents=True, exist_ok=True)
-    behaviour = behaviour_for(env, config)
-    cameras = render.FILTER_VIEWS
-    num_views = len(cameras)
-    flags = len(behaviour.flag_names)
-    layout = _layout(config, env, encoder, num_views, flags)
-    texts_of = ConstraintTexts(env, config.task)
-    recorded = {s["index"]: s for s in (existing or {}).get("shards", [])}
-    size = (config.image_size, config.image_size)
-    meta = {
-        "format": FORMAT,
-        "identity": identity,
-        "config": dataclasses.asdict(config),
-        "task": config.task,
-        "encoder": {"spec": config.encoder, "encoder_id": encoder.encoder_id,
-                    "weights_hash": encoder.weights_hash, "token_dim": encoder.token_dim,
-                    "num_tokens": encoder.num_tokens(num_views), "needs_views": encoder.needs_views},
-        "pooling": config.pooling,
-        "render": {"size": list(size), "cameras": list(cameras), "multisamples": config.multisamples,
-                   "gl_backend": os.environ.get("MUJOCO_GL") or "default",
-                   "note": "views are rendered for every row; the gt encoder does not read them"},
-        "behaviour": {"mixture": behaviour.mixture, "note": behaviour.mixture_note,
-                      "filter": None if behaviour.filter_path is None else f"checkpoints/{config.task}/general",
-                      "filter_params_sha256": behaviour.filter_params_sha256,
-                      "behaviour_nominal": config.behaviour_nominal,
-                      "behaviour_actor": config.behaviour_actor,
-                      "exploration_noise": config.exploration_noise},
-        "seeds": {"seed": config.seed,
-                  "segment_key": "fold_in(fold_in(PRNGKey(seed), shard), segment)",
-                  "segments_per_shard": config.shard_size // config.segment_size},
-        "robot_state": ("gt: the GT observation itself" if not encoder.needs_views else
-                        "obs[:23] = [q, qdot, tcp_pos, tcp_quat, fingers] -> [-1, 1]: q by the joint "
-                        "ranges, qdot / Panda joint speed limits, tcp_pos by the task's TCP workspace "
-                        "box, quat as is, fingers by [0, FINGER_OPEN]; clipped"),
-        "rows": "row t * num_envs + e of each segment; segments in order within a shard",
-        "arrays": {k: {"shape": list(s), "dtype": d} for k, (s, d) in layout.items()},
-        "flag_names": list(behaviour.flag_names),
-        "flags_of": "the row's own state s_t (state.info); done/truncated/next_h: of the step's result",
-        "bytes_per_transition": _pooled_bytes(env.observation_size, env.action_size, flags,
-                                              encoder.token_dim, encoder.num_tokens(num_views)),
-        "shard_size": config.shard_size,
-        "shards": [],
-    }
-    meta["bytes_per_transition"]["this"] = meta["bytes_per_transition"][
-        "pooled" if config.pooling == "mean" else "tokens"]
-    shards: list[ShardReport] = []
-    pool = ViewPool(env, cameras, *size, workers=workers, multisamples=config.multisamples)
-    startup_s = time.perf_counter() - start
-    if progress is not None:
-        progress("start", {"startup_s": startup_s, "compile_s": behaviour.compile_s,
-                           "views_start_s": pool.start_s, "shards": config.num_shards})
-    try:
-        for index in range(config.num_shards):
-            final = out / shard_name(index)
-            if final.exists():
-                digest = verify_shard(final)
-                if digest is None:
-                    raise OSError(f"{final} is a finished shard whose files do not match their "
-                                  f"hashes ({SHARD_FILES}); it is not rewritten: delete it to rebuild it")
-                if index in recorded and recorded[index]["sha256"] != digest:
-                    raise OSError(f"{final} does not match the sha256 in {out / METADATA}; delete it to rebuild it")
-                entry = recorded.get(index) or {"index": index, "name": final.name,
-                                                "rows": config.shard_size, "sha256": digest}
-                meta["shards"].append(entry)
-                shards.append(ShardReport(index, config.shard_size, 0, 0, 0, 0, skipped=True))
-                continue
-            report = _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index,
-                                  final, mean_pool, progress)
-            shards.append(report)
-            meta["shards"].append({"index": index, "name": final.name, "rows": report.rows,
-                                   "sha256": report.sha256, "seconds": {
-                                       "physics": round(report.physics_s, 3),
-                                       "render": round(report.render_s, 3),
-                                       "encode": round(report.encode_s, 3),
-                                       "write": round(report.write_s, 3)}})
+    # Created here; removed again if the build fails before writing anything.
+    with outputs.output_dir(out, option="out_dir"):
+        compile_start = time.perf_counter()
+        behaviour = behaviour_for(env, config)  # compiled once per process
+        compile_s = time.perf_counter() - compile_start
+        cameras = render.FILTER_VIEWS
+        num_views = len(cameras)
+        flags = len(behaviour.flag_names)
+        layout = _layout(config, env, encoder, num_views, flags)
+        texts_of = ConstraintTexts(env, config.task)
+        recorded = {s["index"]: s for s in (existing or {}).get("shards", [])}
+        size = (config.image_size, config.image_size)
+        meta = {
+            "format": FORMAT,
+            "identity": identity,
+            "config": dataclasses.asdict(config),
+            "task": config.task,
+            "encoder": {"spec": config.encoder, "encoder_id": encoder.encoder_id,
+                        "weights_hash": encoder.weights_hash, "token_dim": encoder.token_dim,
+                        "num_tokens": encoder.num_tokens(num_views), "needs_views": encoder.needs_views},
+            "pooling": config.pooling,
+            "render": {"size": list(size), "cameras": list(cameras), "multisamples": config.multisamples,
+                       "gl_backend": os.environ.get("MUJOCO_GL") or "default",
+                       "note": "views are rendered for every row; the gt encoder does not read them"},
+            "behaviour": {"mixture": behaviour.mixture, "note": behaviour.mixture_note,
+                          "filter": None if behaviour.filter_path is None else f"checkpoints/{config.task}/general",
+                          "filter_params_sha256": behaviour.filter_params_sha256,
+                          "behaviour_nominal": config.behaviour_nominal,
+                          "behaviour_actor": config.behaviour_actor,
+                          "exploration_noise": config.exploration_noise},
+            "seeds": {"seed": config.seed,
+                      "segment_key": "fold_in(fold_in(PRNGKey(seed), shard), segment)",
+                      "segments_per_shard": config.shard_size // config.segment_size},
+            "robot_state": ("gt: the GT observation itself" if not encoder.needs_views else
+                            "obs[:23] = [q, qdot, tcp_pos, tcp_quat, fingers] -> [-1, 1]: q by the joint "
+                            "ranges, qdot / Panda joint speed limits, tcp_pos by the task's TCP workspace "
+                            "box, quat as is, fingers by [0, FINGER_OPEN]; clipped"),
+            "rows": "row t * num_envs + e of each segment; segments in order within a shard",
+            "arrays": {k: {"shape": list(s), "dtype": d} for k, (s, d) in layout.items()},
+            "flag_names": list(behaviour.flag_names),
+            "flags_of": "the row's own state s_t (state.info); done/truncated/next_h: of the step's result",
+            "bytes_per_transition": _pooled_bytes(env.observation_size, env.action_size, flags,
+                                                  encoder.token_dim, encoder.num_tokens(num_views)),
+            "shard_size": config.shard_size,
+            "shards": [],
+        }
+        meta["bytes_per_transition"]["this"] = meta["bytes_per_transition"][
+            "pooled" if config.pooling == "mean" else "tokens"]
+        shards: list[ShardReport] = []
+        pool = ViewPool(env, cameras, *size, workers=workers, multisamples=config.multisamples)
+        startup_s = time.perf_counter() - start
+        if progress is not None:
+            progress("start", {"startup_s": startup_s, "compile_s": compile_s,
+                               "views_start_s": pool.start_s, "shards": config.num_shards})
+        try:
+            for index in range(config.num_shards):
+                final = out / shard_name(index)
+                if final.exists():
+                    digest = verify_shard(final)
+                    if digest is None:
+                        raise OSError(f"{final} is a finished shard whose files do not match their "
+                                      f"hashes ({SHARD_FILES}); it is not rewritten: delete it to rebuild it")
+                    if index in recorded and recorded[index]["sha256"] != digest:
+                        raise OSError(f"{final} does not match the sha256 in {out / METADATA}; delete it to rebuild it")
+                    entry = recorded.get(index) or {"index": index, "name": final.name,
+                                                    "rows": config.shard_size, "sha256": digest}
+                    meta["shards"].append(entry)
+                    shards.append(ShardReport(index, config.shard_size, 0, 0, 0, 0, skipped=True))
+                    continue
+                report = _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index,
+                                      final, mean_pool, progress)
+                shards.append(report)
+                meta["shards"].append({"index": index, "name": final.name, "rows": report.rows,
+                                       "sha256": report.sha256, "seconds": {
+                                           "physics": round(report.physics_s, 3),
+                                           "render": round(report.render_s, 3),
+                                           "encode": round(report.encode_s, 3),
+                                           "write": round(report.write_s, 3)}})
+                _finish_meta(meta, out)
+                if progress is not None:
+                    progress("shard", {"report": report, "of": config.num_shards})
+            # Shards of an earlier, larger target stay valid and listed (never dropped or rewritten).
+            listed = {s["index"] for s in meta["shards"]}
+            meta["shards"] += [s for i, s in recorded.items() if i not in listed]
             _finish_meta(meta, out)
-            if progress is not None:
-                progress("shard", {"report": report, "of": config.num_shards})
-        # Shards of an earlier, larger target stay valid and listed (never dropped or rewritten).
-        listed = {s["index"] for s in meta["shards"]}
-        meta["shards"] += [s for i, s in recorded.items() if i not in listed]
-        _finish_meta(meta, out)
-    finally:
-        pool.close()
+        finally:
+            pool.close()
     return BuildReport(out, meta, shards, startup_s)
 
 
