@@ -2,7 +2,8 @@
 
 - ``mjx_hj.train.cli``: ``train``, ``sweep``, ``curves``, ``bench learner``;
 - ``mjx_hj.eval.cli``: ``eval``, ``report``, ``demo``, ``bench filter``;
-- ``mjx_hj.envs.cli``: ``bench env``.
+- ``mjx_hj.envs.cli``: ``bench env``, ``bench render``;
+- ``mjx_hj.vl.cli``: ``latents`` (latent datasets of camera views for VL filters).
 
 A room registers with ``register(commands, bench)`` where both are argparse sub-parser
 groups; each parser sets ``func=callable(args) -> int``. The hub is the one error path: an
