@@ -1,0 +1,121 @@
+"""Linear probes and retrieval from the default encoder's frozen latents (the model card's numbers).
+
+Held-out scenes (a seed the pretraining did not use) with ONE catalogue object each, so each
+label is a property of the scene: object identity (the catalogue name, 130-way, and the object
+type, 10-way), colour, geometric shape, and the gripper's (TCP) distance to the object. The
+feature is the mean of the frozen image tokens of both filter views (what mean pooling hands a
+filter, less the text and state tokens, which are the same for every scene here). Probes are
+ridge regressions (closed form; one-vs-rest least squares for classes) on standardised
+features, the ridge strength picked on a validation split of the training part; 70 % of scenes
+train, 30 % test. Chance: the test set's most frequent class (R^2: 0).
+
+Retrieval: each test scene among ``candidates - 1`` others whose object differs; the query "the
+<object>" (or "something <colour>") embedded by the text tower must rank its scene first by
+cosine similarity in the joint space (chance 1 / candidates).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from mjx_hj import validation
+from mjx_hj.vl import catalogue
+
+RIDGES = (0.01, 0.1, 1.0, 10.0, 100.0)
+TRAIN_FRACTION = 0.7
+
+
+def _ridge(x: np.ndarray, y: np.ndarray, lam: float) -> np.ndarray:
+    x1 = np.concatenate([x, np.ones((len(x), 1))], axis=1)
+    reg = lam * np.eye(x1.shape[1])
+    reg[-1, -1] = 0.0
+    return np.linalg.solve(x1.T @ x1 + reg, x1.T @ y)
+
+
+def _predict(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    return np.concatenate([x, np.ones((len(x), 1))], axis=1) @ w
+
+
+def _r2(y: np.ndarray, pred: np.ndarray) -> float:
+    return float(1.0 - np.sum((y - pred) ** 2) / np.sum((y - y.mean()) ** 2))
+
+
+def linear_probe(train_x, train_y, test_x, test_y, *, classes: int | None) -> dict[str, float]:
+    """Test accuracy (classes) or R^2 (``classes=None``) of a ridge probe; the ridge strength is
+    picked on the last 20 % of the training part, then refit on all of it."""
+    mean, std = train_x.mean(0), train_x.std(0) + 1e-6
+    train_x, test_x = (train_x - mean) / std, (test_x - mean) / std
+    target = np.eye(classes)[train_y] if classes else train_y[:, None]
+    cut = int(0.8 * len(train_x))
+
+    def score(w, x, y):
+        pred = _predict(x, w)
+        return float(np.mean(pred.argmax(1) == y)) if classes else _r2(y, pred[:, 0])
+
+    best = max(RIDGES, key=lambda lam: score(_ridge(train_x[:cut], target[:cut], lam), train_x[cut:], train_y[cut:]))
+    w = _ridge(train_x, target, best)
+    result = {"test": score(w, test_x, test_y), "ridge": best}
+    if classes:
+        result["chance"] = float(np.bincount(test_y, minlength=classes).max() / len(test_y))
+    else:
+        result["chance"] = 0.0
+    return result
+
+
+def retrieval(encoder: Any, embeddings: np.ndarray, labels: np.ndarray, queries: list[str], *,
+              candidates: int, seed: int) -> dict[str, float]:
+    """Top-1 text-to-scene retrieval: scene i among ``candidates - 1`` scenes with other labels."""
+    text = encoder.text_embedding(queries)  # [N, D], query i names scene i's label
+    rng = np.random.default_rng(seed)
+    hits = []
+    for i in range(len(labels)):
+        others = np.flatnonzero(labels != labels[i])
+        pool = np.concatenate([[i], rng.choice(others, candidates - 1, replace=False)])
+        hits.append(int(np.argmax(embeddings[pool] @ text[i]) == 0))
+    return {"top1": float(np.mean(hits)), "chance": 1.0 / candidates, "candidates": candidates, "queries": len(hits)}
+
+
+def measure(encoder: Any, *, count: int = 600, seed: int = 1, candidates: int = 4, log=print) -> dict[str, Any]:
+    """Probe accuracies and retrieval on ``count`` held-out one-object scenes (see the module
+    docstring)."""
+    validation.integer("count", count, 20, 1_000_000)
+    validation.integer("candidates", candidates, 2, 100)
+    scenes = catalogue.make_scenes(count, seed, size=encoder.config["image_size"], min_objects=1, max_objects=1)
+    obj = scenes.objects[:, 0]
+    labels = {
+        "object_name": (obj, len(catalogue.CATALOGUE)),
+        "object_type": (np.array([catalogue.TYPE_NAMES.index(catalogue.CATALOGUE[i].type_name) for i in obj]),
+                        len(catalogue.TYPE_NAMES)),
+        "colour": (np.array([catalogue.COLOR_NAMES.index(catalogue.CATALOGUE[i].color) for i in obj]),
+                   len(catalogue.COLOR_NAMES)),
+        "shape": (np.array([catalogue.SHAPES.index(catalogue.CATALOGUE[i].shape) for i in obj]),
+                  len(catalogue.SHAPES)),
+    }
+    features = np.concatenate([encoder.image_tokens(scenes.views[i:i + 64]).mean(axis=1)
+                               for i in range(0, count, 64)])
+    cut = int(TRAIN_FRACTION * count)
+    result: dict[str, Any] = {"scenes": count, "seed": seed, "train": cut, "test": count - cut,
+                              "feature": "mean of the frozen image tokens of both views (128-d)"}
+    for name, (y, classes) in labels.items():
+        result[name] = linear_probe(features[:cut], y[:cut], features[cut:], y[cut:], classes=classes)
+    distance = scenes.distances[:, 0]
+    result["gripper_object_distance"] = linear_probe(features[:cut], distance[:cut], features[cut:],
+                                                     distance[cut:], classes=None)
+    result["gripper_object_distance"]["metric"] = "R^2"
+    test = slice(cut, count)
+    embeddings = np.concatenate([encoder.image_embedding(scenes.views[i:i + 64]) for i in range(0, count, 64)])
+    result["retrieve_object"] = retrieval(
+        encoder, embeddings[test], obj[test], [catalogue.caption(i) for i in obj[test]],
+        candidates=candidates, seed=seed)
+    colour = labels["colour"][0]
+    result["retrieve_colour"] = retrieval(
+        encoder, embeddings[test], colour[test], [f"something {catalogue.COLOR_NAMES[c]}" for c in colour[test]],
+        candidates=candidates, seed=seed)
+    log("probes: " + ", ".join(
+        f"{k} {v['test']:.2f} (chance {v['chance']:.2f})" for k, v in result.items()
+        if isinstance(v, dict) and "test" in v)
+        + f"; retrieval object {result['retrieve_object']['top1']:.2f}, colour {result['retrieve_colour']['top1']:.2f}"
+        f" (chance {1 / candidates:.2f})")
+    return result
