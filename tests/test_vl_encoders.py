@@ -255,11 +255,7 @@ def test_unknown_spec_lists_accepted(spec):
     assert all(form in message for form in ENCODER_SPECS)
 
 
-@pytest.mark.parametrize("spec", ["", "default", "embedded"])
-def test_default_embedded_encoder_is_a_clear_error(spec):
-    with pytest.raises(ValueError, match="embedded encoder is not available yet") as excinfo:
-        make_encoder(spec)
-    assert "gt" in _one_line_error(excinfo) and "hf:<local directory>" in str(excinfo.value)
+# The default/embedded specs load the shipped encoder: tests/test_default_encoder.py.
 
 
 def test_bad_directories_are_clear_errors(tiny_dirs, tmp_path, no_network):

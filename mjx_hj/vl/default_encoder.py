@@ -143,6 +143,10 @@ class MiniLM:
             self._cache[text] = (states, states.mean(axis=0))
         return self._cache[text]
 
+    def clear_cache(self) -> None:
+        """Forget the cached texts (to time MiniLM itself)."""
+        self._cache.clear()
+
     def sentence(self, texts: list[str]) -> np.ndarray:
         """Mean-pooled sentence embeddings [N, 384] (all-MiniLM-L6-v2's pooling)."""
         return np.stack([self.states(t)[1] for t in texts])

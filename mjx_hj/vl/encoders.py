@@ -29,8 +29,10 @@ Specs (:func:`make_encoder`)
   torch and transformers are imported only here (``pip install -e ".[vl]"``), so
   ``import mjx_hj`` stays light. Runs in PyTorch under ``torch.no_grad()`` in eval mode (no
   dropout), float32, on CUDA when available (else CPU); returns numpy float32.
-- the default, embedded encoder (``default``/``embedded``/empty): trained by another part of the
-  project; not available yet, so its spec is a clear error naming the accepted ones.
+- ``default`` / ``embedded`` / empty: the default, embedded encoder
+  (:class:`mjx_hj.vl.default_encoder.DefaultEncoder`, ``mjx-hj-default-v1``): our small image
+  tower pretrained on catalogue scenes and aligned with the packaged all-MiniLM-L6-v2 text
+  tower; loads offline from ``checkpoints/encoder/`` (docs/ENCODER_CARD.md).
 
 Which token sequence is pooled
 ------------------------------
@@ -109,7 +111,7 @@ import numpy as np
 from mjx_hj.errors import UserError
 
 HF_MODEL_TYPES = ("siglip", "clip", "paligemma")
-ENCODER_SPECS = ("gt", "hf:<local directory>")
+ENCODER_SPECS = ("default", "gt", "hf:<local directory>")
 DEFAULT_SPEC_NAMES = ("", "default", "embedded")
 PALIGEMMA_MAX_TEXT_TOKENS = 200  # openpi's pi0.5 max_token_len
 STATE_BINS = 256  # openpi's pi0.5 state discretisation
@@ -556,7 +558,8 @@ def make_encoder(
     max_text_tokens: int | None = None,
     device: str | None = None,
 ) -> Encoder:
-    """The encoder for ``spec``: ``gt`` or ``hf:<local directory>`` (see the module docstring).
+    """The encoder for ``spec``: ``default``, ``gt`` or ``hf:<local directory>`` (see the module
+    docstring).
 
     ``observation_size`` is for ``gt`` (checked against its input); the other options are
     for ``hf:``."""
@@ -564,10 +567,9 @@ def make_encoder(
         raise ValueError(f"encoder spec must be a str, got {type(spec).__name__}; accepted: {', '.join(ENCODER_SPECS)}")
     stripped = spec.strip()
     if stripped.lower() in DEFAULT_SPEC_NAMES:
-        raise ValueError(
-            f"encoder spec {spec!r}: the default embedded encoder is not available yet "
-            f"(another part of the project trains it); accepted: {', '.join(ENCODER_SPECS)}"
-        )
+        from mjx_hj.vl.default_encoder import DefaultEncoder
+
+        return DefaultEncoder()
     if stripped == "gt":
         return GTEncoder(observation_size)
     if stripped.startswith("hf:"):

@@ -119,3 +119,27 @@ def measure(encoder: Any, *, count: int = 600, seed: int = 1, candidates: int = 
         + f"; retrieval object {result['retrieve_object']['top1']:.2f}, colour {result['retrieve_colour']['top1']:.2f}"
         f" (chance {1 / candidates:.2f})")
     return result
+
+
+def latency_ms(encoder: Any, *, sizes: tuple[int, ...] = (64, 224), steps: int = 30) -> dict[str, Any]:
+    """Median ``encode`` latency (ms) at batch 1 with the filters' 2 views and one constraint:
+    per input image size, with the text cached (one constraint per episode: the usual case)
+    and with MiniLM run every call (a new text each time)."""
+    from mjx_hj.hardware import describe, time_calls_ms
+
+    validation.integer("steps", steps, 1, 100_000)
+    result: dict[str, Any] = {"batch": 1, "views": 2, "hardware": describe()}
+    text = ["do not touch the purple cube"]
+    state = np.zeros((1, 9), np.float32)
+
+    def fresh(views):
+        encoder.text_tower.clear_cache()
+        return encoder.encode(views, text, state).tokens
+
+    for size in sizes:
+        views = np.random.default_rng(0).integers(0, 256, (1, 2, size, size, 3), dtype=np.uint8)
+        cached = time_calls_ms(lambda v: encoder.encode(v, text, state).tokens, (views,), steps, warmup=3)
+        uncached = time_calls_ms(fresh, (views,), steps, warmup=3)
+        result[f"{size}px"] = {"text_cached_ms": round(float(np.median(cached)), 2),
+                               "text_uncached_ms": round(float(np.median(uncached)), 2)}
+    return result
