@@ -167,12 +167,14 @@ class SceneRenderer:
     def close(self) -> None:
         self.renderer.close()
 
-    def _layout(self, rng: np.random.Generator, num_objects: int) -> list[tuple[int, np.ndarray, float]]:
-        """``num_objects`` (catalogue index, position, yaw) without overlapping footprints."""
+    def _layout(self, rng: np.random.Generator, num_objects: int,
+                chosen: tuple[int, ...] = ()) -> list[tuple[int, np.ndarray, float]]:
+        """``num_objects`` (catalogue index, position, yaw) without overlapping footprints: the
+        ``chosen`` catalogue indices first, then random ones."""
         placed: list[tuple[int, np.ndarray, float]] = []
         used_types: dict[int, int] = {}
         while len(placed) < num_objects:
-            index = int(rng.integers(len(CATALOGUE)))
+            index = chosen[len(placed)] if len(placed) < len(chosen) else int(rng.integers(len(CATALOGUE)))
             t = TYPE_NAMES.index(CATALOGUE[index].type_name)
             if used_types.get(t, 0) >= SLOTS or any(p[0] == index for p in placed):
                 continue
@@ -197,12 +199,15 @@ class SceneRenderer:
         q = np.clip(q, self.arm_range[:, 0] + 0.01, self.arm_range[:, 1] - 0.01)
         return np.concatenate([q, np.full(2, rng.uniform(0.0, robot.FINGER_OPEN))]).astype(np.float32)
 
-    def scene(self, rng: np.random.Generator, num_objects: int):
-        """One random scene: (views [V, H, W, 3], objects [MAX_OBJECTS], positions, tcp, arm)."""
+    def scene(self, rng: np.random.Generator, num_objects: int, chosen: tuple[int, ...] = ()):
+        """One random scene: (views [V, H, W, 3], objects [MAX_OBJECTS], positions, tcp, arm).
+        ``chosen``: catalogue indices that must be in it (distinct; the rest are random)."""
+        if len(chosen) > num_objects or len(set(chosen)) != len(chosen):
+            raise ValueError(f"chosen={chosen!r} must be at most {num_objects} distinct catalogue indices")
         m, d = self.model, self.data
         d.mocap_pos[:] = (0.0, 0.0, PARK_Z)
         d.mocap_quat[:] = (1.0, 0.0, 0.0, 0.0)
-        layout = self._layout(rng, num_objects)
+        layout = self._layout(rng, num_objects, tuple(int(c) for c in chosen))
         objects = np.full(MAX_OBJECTS, -1, int)
         positions = np.full((MAX_OBJECTS, 3), np.nan)
         slot_used: dict[int, int] = {}

@@ -11,7 +11,8 @@ train, 30 % test. Chance: the test set's most frequent class (R^2: 0).
 
 Retrieval: each test scene among ``candidates - 1`` others whose object differs; the query "the
 <object>" (or "something <colour>") embedded by the text tower must rank its scene first by
-cosine similarity in the joint space (chance 1 / candidates).
+cosine similarity in the joint space (chance 1 / candidates). The harder "a <type>" query
+ranks its scene among distractors of the SAME colour and another type (shape alone decides).
 """
 
 from __future__ import annotations
@@ -65,13 +66,20 @@ def linear_probe(train_x, train_y, test_x, test_y, *, classes: int | None) -> di
 
 
 def retrieval(encoder: Any, embeddings: np.ndarray, labels: np.ndarray, queries: list[str], *,
-              candidates: int, seed: int) -> dict[str, float]:
-    """Top-1 text-to-scene retrieval: scene i among ``candidates - 1`` scenes with other labels."""
+              candidates: int, seed: int, same: np.ndarray | None = None) -> dict[str, float]:
+    """Top-1 text-to-scene retrieval: scene i among ``candidates - 1`` scenes with other labels
+    (and, with ``same``, the same value of ``same``: e.g. distractors of the same colour, so
+    only the object type can tell them apart). Scenes without enough distractors are skipped."""
     text = encoder.text_embedding(queries)  # [N, D], query i names scene i's label
     rng = np.random.default_rng(seed)
     hits = []
     for i in range(len(labels)):
-        others = np.flatnonzero(labels != labels[i])
+        eligible = labels != labels[i]
+        if same is not None:
+            eligible &= same == same[i]
+        others = np.flatnonzero(eligible)
+        if len(others) < candidates - 1:
+            continue
         pool = np.concatenate([[i], rng.choice(others, candidates - 1, replace=False)])
         hits.append(int(np.argmax(embeddings[pool] @ text[i]) == 0))
     return {"top1": float(np.mean(hits)), "chance": 1.0 / candidates, "candidates": candidates, "queries": len(hits)}
@@ -113,10 +121,15 @@ def measure(encoder: Any, *, count: int = 600, seed: int = 1, candidates: int = 
     result["retrieve_colour"] = retrieval(
         encoder, embeddings[test], colour[test], [f"something {catalogue.COLOR_NAMES[c]}" for c in colour[test]],
         candidates=candidates, seed=seed)
+    types = labels["object_type"][0]
+    result["retrieve_type_same_colour"] = retrieval(
+        encoder, embeddings[test], types[test], [f"a {catalogue.TYPE_NAMES[t]}" for t in types[test]],
+        candidates=candidates, seed=seed, same=colour[test])
     log("probes: " + ", ".join(
         f"{k} {v['test']:.2f} (chance {v['chance']:.2f})" for k, v in result.items()
         if isinstance(v, dict) and "test" in v)
-        + f"; retrieval object {result['retrieve_object']['top1']:.2f}, colour {result['retrieve_colour']['top1']:.2f}"
+        + f"; retrieval object {result['retrieve_object']['top1']:.2f}, colour {result['retrieve_colour']['top1']:.2f}, "
+        f"type among same colour {result['retrieve_type_same_colour']['top1']:.2f}"
         f" (chance {1 / candidates:.2f})")
     return result
 
@@ -142,4 +155,38 @@ def latency_ms(encoder: Any, *, sizes: tuple[int, ...] = (64, 224), steps: int =
         uncached = time_calls_ms(fresh, (views,), steps, warmup=3)
         result[f"{size}px"] = {"text_cached_ms": round(float(np.median(cached)), 2),
                                "text_uncached_ms": round(float(np.median(uncached)), 2)}
+    return result
+
+
+ISSUE_OBJECTS = ("moka pot", "purple cube", "yellow book", "white box", "milk box", "wine bottle", "black book",
+                 "yellow cylinder")
+
+
+def named_object_retrieval(encoder: Any, names: tuple[str, ...] = ISSUE_OBJECTS, *, trials: int = 8,
+                           candidates: int = 4, seed: int = 3) -> dict[str, float]:
+    """Per name, top-1 rate over ``trials``: the query "the <name>" must rank the one scene that
+    holds <name> and a random distractor above ``candidates - 1`` scenes of two random objects
+    without it (chance 1 / candidates). Names must be catalogue objects."""
+    for name in names:
+        if name not in catalogue.OBJECT_NAMES:
+            raise ValueError(f"unknown catalogue object {name!r}; accepted: {', '.join(catalogue.OBJECT_NAMES)}")
+    renderer = catalogue.SceneRenderer(encoder.config["image_size"])
+    rng = np.random.default_rng(seed)
+    result = {}
+    try:
+        for name in names:
+            target = catalogue.OBJECT_NAMES.index(name)
+            query = encoder.text_embedding([f"the {name}"])[0]
+            hits = 0
+            for _ in range(trials):
+                views = [renderer.scene(rng, 2, (target,))[0]]
+                while len(views) < candidates:
+                    view, objects, *_ = renderer.scene(rng, 2)
+                    if target not in objects:
+                        views.append(view)
+                hits += int(np.argmax(encoder.image_embedding(np.stack(views)) @ query) == 0)
+            result[name] = hits / trials
+    finally:
+        renderer.close()
+    result["chance"] = 1.0 / candidates
     return result
