@@ -436,8 +436,8 @@ def pretrain(out: str, *, scenes: int = 4000, steps: int = 1200, batch_size: int
     config["probes"] = probes.measure(encoder, count=probe_scenes, seed=seed + 1, log=log)
     config["pretraining"]["total_s"] = round(time.time() - started, 1)
     # timings and probes are a record of this run: they change no weight (weights_sha256 stays)
+    config.update(weights_file=WEIGHTS_FILE, weights_sha256=encoder.config["weights_sha256"])
     with open(os.path.join(out, CONFIG_FILE), "w") as f:
-        json.dump(dict(config, weights_file=WEIGHTS_FILE, weights_sha256=encoder.config["weights_sha256"]),
-                  f, indent=1, sort_keys=True)
+        json.dump(config, f, indent=1, sort_keys=True)
         f.write("\n")
     return config
