@@ -83,6 +83,9 @@ def run_bench_filter(args: argparse.Namespace) -> int:
         hidden=args.hidden,
         depth=args.depth,
         candidates=args.candidates,
+        encoder=args.encoder,
+        view_task=args.view_task,
+        view_size=args.view_size,
     )
     result = latency.bench_filter(config)
     print(json.dumps(result, indent=2, allow_nan=False) if args.json else latency.table(result))
@@ -154,4 +157,10 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--hidden", type=int, default=defaults.hidden)
     b.add_argument("--depth", type=int, default=defaults.depth)
     b.add_argument("--candidates", type=int, default=defaults.candidates)
+    b.add_argument("--encoder", default=None, metavar="SPEC",
+                   help="VL filter: time the encoding with this encoder (default, gt, hf:<dir>); default: GT")
+    b.add_argument("--view-task", dest="view_task", default=defaults.view_task,
+                   help="task whose scene the VL encoding sees (default safe_grab)")
+    b.add_argument("--view-size", dest="view_size", type=int, default=defaults.view_size,
+                   help="pixels of each view for --encoder (default 224)")
     b.set_defaults(func=run_bench_filter)

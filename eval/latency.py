@@ -34,6 +34,12 @@ class LatencyConfig:
     hidden: int = 512
     depth: int = 4
     candidates: int = 200  # min-deviation selection: half actor samples, half perturbations
+    # VL: time the encoding row with this encoder spec (``default``, ``gt``, ``hf:<dir>``) on the
+    # two filter views of a ``view_task`` scene at ``view_size`` px; the networks then take the
+    # mean-pooled latent (``obs_size`` is the encoder's width). ``None``: GT (encoding 0).
+    encoder: str | None = None
+    view_task: str = "safe_grab"
+    view_size: int = 224
 
     def __post_init__(self) -> None:
         validation.integer("--steps", self.steps, 1)
@@ -42,6 +48,9 @@ class LatencyConfig:
         validation.integer("--hidden", self.hidden, 1)
         validation.integer("--depth", self.depth, 1)
         validation.integer("--candidates", self.candidates, 1)
+        validation.integer("--view-size", self.view_size, 8, 4096)
+        if self.encoder is not None and not self.encoder.strip():
+            raise ValueError("--encoder is empty; give default, gt or hf:<local directory> (or leave it out: GT)")
 
 
 def random_trained_filter(
@@ -63,9 +72,43 @@ def random_trained_filter(
     return TrainedFilter(actor, critic, spec)
 
 
+def encoding_call(config: LatencyConfig) -> tuple[tuple[Any, tuple], tuple[Any, tuple], int, str]:
+    """(encoding call, rendering call, pooled width, note) for a VL filter at batch 1.
+
+    Encoding is what the paper's Table 4 row times: the two filter views, the constraint text
+    and the robot state of one state -> the mean-pooled latent z. The views are rendered once
+    beforehand (rendering is the simulator's camera, timed as its own row).
+    """
+    from mjx_hj.envs.render import FILTER_VIEWS
+    from mjx_hj.envs.views import ViewPool
+    from mjx_hj.vl import latents
+    from mjx_hj.vl.pooling import mean_pool
+
+    env = make(config.view_task)
+    batch = jax.tree.map(lambda x: x[None], jax.jit(env.reset)(jax.random.PRNGKey(3)))
+    encoder = latents.encoder_for_env(config.encoder, env)
+    obs = np.asarray(batch.obs)
+    texts = latents.ConstraintTexts(env, config.view_task)(obs)
+    robot_state = latents.encoder_input(encoder, env, obs)
+    pool = ViewPool(env, FILTER_VIEWS, config.view_size, config.view_size, workers=0)
+    views = pool.render(batch)
+
+    def encode(views, robot_state):
+        tokens = encoder.encode(views, texts, robot_state)
+        return mean_pool(tokens.tokens, tokens.mask)[0]
+
+    note = (f"{encoder.encoder_id}: {len(FILTER_VIEWS)} views {config.view_size} px + constraint "
+            f"text + robot state -> mean-pooled z ({encoder.token_dim})")
+    return (encode, (views, robot_state)), (pool.render, (batch,)), int(encoder.token_dim), note
+
+
 def bench_filter(config: LatencyConfig) -> dict[str, Any]:
     """Latency at batch 1 (mean, std, median over ``config.steps`` synchronised calls) of Table 4's rows."""
     key = jax.random.PRNGKey(0)
+    encoding, rendering, note = None, None, "0 for GT: the observation is the state"
+    if config.encoder is not None:
+        encoding, rendering, width, note = encoding_call(config)
+        config = dataclasses.replace(config, obs_size=width)
     net = random_trained_filter(config.obs_size, config.action_size, config.hidden, config.depth)
     obs = jax.random.normal(jax.random.PRNGKey(1), (config.obs_size,))
     a_nom = jnp.zeros((config.action_size,))
@@ -78,7 +121,7 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
     env = make(config.task)
     state = jax.jit(env.reset)(jax.random.PRNGKey(2))
     rows_spec = [
-        ("encoding", None, "0 for GT: the observation is the state"),
+        ("encoding", encoding, note),
         ("critic", (jax.jit(lambda n, o, a: n.q(o, a)), (net, obs, a_nom)), "Q(z, a), twin min"),
         ("actor", (jax.jit(lambda n, o: n.mean_action(o)), (net, obs)), "actor mean action"),
         (
@@ -98,6 +141,9 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
         ),
         ("nominal", (jax.jit(env.nominal_action), (state,)), f"{config.task} scripted controller"),
     ]
+    if rendering is not None:
+        rows_spec.insert(1, ("rendering", rendering, f"the two filter views of one state at {config.view_size} px "
+                                                      "(the simulator's cameras; not in the paper's row)"))
     rows = []
     for name, call, note in rows_spec:
         times = [0.0] if call is None else hardware.time_calls_ms(call[0], call[1], config.steps)
@@ -122,6 +168,7 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
             "hidden": config.hidden,
             "depth": config.depth,
             "candidates": config.candidates,
+            "encoder": config.encoder,
         },
         "hardware": hardware.hardware_info(),
         "versions": hardware.package_versions(),

@@ -124,3 +124,17 @@ def test_pretrain_command_rejects_bad_values_before_work(tmp_path):
     with pytest.raises(ValueError, match="--steps"):
         args.func(args)
     assert not out.exists()  # nothing left behind
+
+
+def test_bench_filter_times_the_vl_encoding_row(capsys):
+    """``mjx-hj bench filter --encoder default``: paper Table 4's encoding row for a VL filter
+    (two views + constraint text + robot state -> pooled z) is timed, and the networks take z."""
+    from mjx_hj.cli import main
+
+    assert main(["bench", "filter", "--encoder", "default", "--view-size", "32", "--steps", "2",
+                 "--hidden", "16", "--depth", "1", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    rows = {r["component"]: r for r in result["rows"]}
+    assert rows["encoding"]["mean_ms"] > 0 and "mjx-hj-default-v1" in rows["encoding"]["note"]
+    assert rows["rendering"]["mean_ms"] > 0
+    assert result["networks"]["obs_size"] == 128 and result["networks"]["encoder"] == "default"

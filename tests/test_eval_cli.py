@@ -99,6 +99,8 @@ def test_bench_filter_steps_zero_is_an_error(capsys):
     line = error_line(capsys, ["bench", "filter", "--json", "--steps", "0"], "bench filter")
     assert "--steps=0 is outside the accepted range [1, inf)" in line
     assert "--candidates=0" in error_line(capsys, ["bench", "filter", "--candidates", "0"], "bench filter")
+    assert "--encoder is empty" in error_line(capsys, ["bench", "filter", "--encoder", " "], "bench filter")
+    assert "--view-size=4" in error_line(capsys, ["bench", "filter", "--view-size", "4"], "bench filter")
 
 
 def test_report_out_that_is_a_directory(tmp_path, capsys):

@@ -439,7 +439,8 @@ def _layout(config: LatentBuildConfig, env: Any, encoder: Any, num_views: int, f
     return layout
 
 
-def _make_encoder(spec: str, env: Any) -> Any:
+def encoder_for_env(spec: str, env: Any) -> Any:
+    """The encoder of ``spec`` for ``env`` (``gt`` is told the env's observation size)."""
     from mjx_hj.vl.encoders import make_encoder
 
     if spec.strip() == "gt":
@@ -447,7 +448,7 @@ def _make_encoder(spec: str, env: Any) -> Any:
     return make_encoder(spec)
 
 
-def _encoder_input(encoder: Any, env: Any, obs: np.ndarray) -> np.ndarray:
+def encoder_input(encoder: Any, env: Any, obs: np.ndarray) -> np.ndarray:
     """``gt`` takes the GT observation itself; image encoders take the normalised robot state."""
     return np.asarray(obs, np.float32) if not encoder.needs_views else normalised_robot_state(env, obs)
 
@@ -500,7 +501,7 @@ def build_latents(
     env = registry.make(config.task)
     if env.mj_model is None:
         raise ValueError(f"task {config.task!r} has no MuJoCo model to render; latent datasets need a Panda task")
-    encoder = _make_encoder(config.encoder, env)
+    encoder = encoder_for_env(config.encoder, env)
     identity = {**config.identity(), "encoder_id": encoder.encoder_id, "weights_hash": encoder.weights_hash}
     existing = _check_existing(out, identity) if out.exists() else None
     # Created here; removed again if the build fails before writing anything.
@@ -626,7 +627,7 @@ def _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index,
             render_s += time.perf_counter() - t0
             t0 = time.perf_counter()
             obs = flat["obs"][first:last]
-            latents = encoder.encode(views, texts_of(obs), _encoder_input(encoder, env, obs))
+            latents = encoder.encode(views, texts_of(obs), encoder_input(encoder, env, obs))
             if config.pooling == "mean":
                 latent = np.asarray(mean_pool(latents.tokens, latents.mask))
             else:
