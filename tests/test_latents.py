@@ -144,7 +144,7 @@ def test_hf_tokens_and_pooled(built, tmp_path):
     model = build_tiny("siglip", str(tmp_path / "siglip"))
     one = {**SMALL, "transitions": 16, "encoder": f"hf:{model}"}
     tokens = build_latents(LatentBuildConfig(**one, pooling="tokens"), tmp_path / "tokens", workers=0)
-    pooled = build_latents(LatentBuildConfig(**one, pooling="mean"), tmp_path / "pooled", workers=0)
+    build_latents(LatentBuildConfig(**one, pooling="mean"), tmp_path / "pooled", workers=0)
     t, p = open_latents(tmp_path / "tokens").arrays(), open_latents(tmp_path / "pooled").arrays()
     meta = tokens.metadata
     num_tokens, dim = meta["encoder"]["num_tokens"], meta["encoder"]["token_dim"]
