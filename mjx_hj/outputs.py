@@ -9,6 +9,7 @@ leave no empty directories behind.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 from collections.abc import Iterator
 from pathlib import Path
@@ -81,3 +82,17 @@ def remove_empty_tree(directory: Path) -> None:
     for root, _, _ in sorted(os.walk(directory), key=lambda entry: -len(entry[0])):
         with contextlib.suppress(OSError):
             os.rmdir(root)  # only succeeds while empty
+
+
+def hash_file_into(digest: "hashlib._Hash", path: str | os.PathLike) -> None:
+    """Feed the bytes of ``path`` into ``digest`` in 16 MiB chunks (files of any size)."""
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 24), b""):
+            digest.update(chunk)
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of the file at ``path`` (hex): the integrity record of written files."""
+    digest = hashlib.sha256()
+    hash_file_into(digest, path)
+    return digest.hexdigest()

@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from mjx_hj.errors import UserError
+from mjx_hj.outputs import file_sha256
 from mjx_hj.vl.encoders import Encoder, TokenLatents
 
 ENCODER_ID = "mjx-hj-default-v1"
@@ -75,14 +76,6 @@ def shipped_dir() -> str:
     """``checkpoints/encoder`` of the repository (the shipped weights)."""
     return os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                         "checkpoints", "encoder")
-
-
-def file_sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 24), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 # ---- the frozen text tower ------------------------------------------------------------------

@@ -109,6 +109,7 @@ from typing import Any
 import numpy as np
 
 from mjx_hj.errors import UserError
+from mjx_hj.outputs import hash_file_into
 
 HF_MODEL_TYPES = ("siglip", "clip", "paligemma")
 ENCODER_SPECS = ("default", "gt", "hf:<local directory>")
@@ -318,9 +319,7 @@ def directory_hash(directory: str) -> str:
     for name in names:
         path = os.path.join(directory, name)
         digest.update(f"{name}\0{os.path.getsize(path)}\0".encode())
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 24), b""):
-                digest.update(chunk)
+        hash_file_into(digest, path)
     return digest.hexdigest()
 
 

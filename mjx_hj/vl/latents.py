@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from mjx_hj import outputs, validation
+from mjx_hj.outputs import file_sha256
 
 FORMAT = "mjx-hj latents v1"
 METADATA = "latents.json"
@@ -311,14 +312,6 @@ def shard_name(index: int) -> str:
     return f"shard_{index:05d}"
 
 
-def _sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 24), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _write_json_atomic(path: Path, value: Any) -> None:
     tmp = path.with_name(path.name + TMP_SUFFIX)
     with open(tmp, "w") as f:
@@ -340,7 +333,7 @@ def verify_shard(directory: Path) -> str | None:
         return None
     for name, expected in files.items():
         path = directory / name
-        if not path.is_file() or _sha256_file(path) != expected:
+        if not path.is_file() or file_sha256(path) != expected:
             return None
     return hashlib.sha256(record.read_bytes()).hexdigest()
 
@@ -369,7 +362,7 @@ class _ShardWriter:
             files[f"{name}.npy"] = None
         self.arrays.clear()
         for name in files:
-            files[name] = _sha256_file(self.tmp / name)
+            files[name] = file_sha256(self.tmp / name)
         (self.tmp / SHARD_FILES).write_text(json.dumps(files, indent=1, sort_keys=True))
         digest = hashlib.sha256((self.tmp / SHARD_FILES).read_bytes()).hexdigest()
         os.rename(self.tmp, self.final)
