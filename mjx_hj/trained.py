@@ -96,6 +96,40 @@ def _strings(name: str, value: Any) -> tuple[str, ...]:
 
 
 @dataclasses.dataclass(frozen=True)
+class VLSpec:
+    """What a VL filter's input ``z`` depends on (recorded in its spec; a VL filter refuses
+    another encoder, pooling or render setting, because its ``z`` would mean something else)."""
+
+    encoder: str  # the spec make_encoder was given: "default", "gt", "hf:<dir>"
+    encoder_id: str  # Encoder.encoder_id
+    encoder_weights_hash: str  # Encoder.weights_hash
+    pooling: str  # mjx_hj.vl.pooling.POOLINGS: "mean" (z = masked mean) or "attention" (tokens in)
+    image_size: int  # views rendered square at this size
+    multisamples: int  # the views' MSAA samples (0: off)
+    views: tuple[str, ...]  # cameras, in encoder order (envs.render.FILTER_VIEWS)
+    token_dim: int  # D
+    num_tokens: int  # T for len(views) views
+
+    def __post_init__(self):
+        for name in ("encoder", "encoder_id", "encoder_weights_hash", "pooling"):
+            if not isinstance(getattr(self, name), str) or not getattr(self, name):
+                raise ValueError(f"vl.{name}={getattr(self, name)!r} must be a non-empty string")
+        from mjx_hj.vl.pooling import POOLINGS  # flax only: no torch
+
+        if self.pooling not in POOLINGS:
+            raise ValueError(f"vl.pooling {self.pooling!r} is not one of {list(POOLINGS)}")
+        for name in ("image_size", "token_dim", "num_tokens"):
+            object.__setattr__(self, name, _count(f"vl.{name}", getattr(self, name), 1))
+        object.__setattr__(self, "multisamples", _count("vl.multisamples", self.multisamples, 0))
+        object.__setattr__(self, "views", _strings("vl.views", self.views))
+
+    def differences(self, other: "VLSpec") -> list[str]:
+        """Fields where ``other`` (e.g. the encoder at hand) differs from this record."""
+        return [f"{f.name}: filter {getattr(self, f.name)!r}, given {getattr(other, f.name)!r}"
+                for f in dataclasses.fields(self) if getattr(self, f.name) != getattr(other, f.name)]
+
+
+@dataclasses.dataclass(frozen=True)
 class FilterSpec:
     """Everything static about a trained filter (hashable, so jit treats it as static)."""
 
@@ -112,6 +146,7 @@ class FilterSpec:
     storage_dtype: str = "float32"
     passthrough_dims: tuple[int, ...] = ()  # action entries the filter takes from a_nom
     objective: str = "avoid"  # the HJ value its critic learned (mjx_hj.hj.OBJECTIVES)
+    vl: VLSpec | None = None  # obs_mode "vl": the encoder, pooling and views its z comes from
     # sha256 of the stored params (params_sha256); None: unrecorded (unverified on load). Not
     # part of equality or the hash: it describes the params, not the static networks, so two
     # filters of one spec share jit caches.
@@ -131,6 +166,11 @@ class FilterSpec:
             raise ValueError(f"params_sha256={self.params_sha256!r} must be 64 lowercase hex digits or null")
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode {self.obs_mode!r} is not one of {list(OBS_MODES)}")
+        if isinstance(self.vl, dict):
+            object.__setattr__(self, "vl", VLSpec(**self.vl))
+        if (self.obs_mode == "vl") != (self.vl is not None):
+            raise ValueError(f"obs_mode {self.obs_mode!r} with vl={self.vl!r}: a VL filter (and only a VL "
+                             "filter) records its encoder, pooling and views in 'vl'")
         if self.kind not in FILTER_KINDS:
             raise ValueError(f"kind {self.kind!r} is not one of {list(FILTER_KINDS)}")
         if self.storage_dtype not in STORAGE_DTYPES:

@@ -86,6 +86,30 @@ class AttentionPooling(nn.Module):
         return pooled.reshape(batch, self.num_queries * out_dim)
 
 
+def filter_input(tokens, mask, pooling: str) -> np.ndarray:
+    """The one definition of a VL filter's input from token latents ``[B, T, D]`` + mask
+    ``[B, T]`` (used by latent builds, training and deployment alike):
+
+    - ``mean``: the masked mean ``z`` ``[B, D]`` (the paper's; cached as is);
+    - ``attention``: the tokens with the mask as one more channel, ``[B, T, D + 1]`` (masked
+      tokens zeroed): the filter's own :class:`AttentionPooling` reads them
+      (:func:`split_filter_input`), so actor and critic still take one array.
+    """
+    if pooling == "mean":
+        return np.asarray(mean_pool(tokens, mask))
+    if pooling == "attention":
+        tokens, mask = np.asarray(tokens, np.float32), np.asarray(mask, bool)
+        _check_shapes(tokens, mask)
+        tokens = np.where(mask[..., None], tokens, 0.0)
+        return np.concatenate([tokens, mask[..., None].astype(np.float32)], axis=-1)
+    raise ValueError(f"pooling={pooling!r} is not one of {', '.join(POOLINGS)}")
+
+
+def split_filter_input(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``[..., T, D + 1]`` (attention pooling's filter input) -> tokens ``[..., T, D]``, mask ``[..., T]``."""
+    return x[..., :-1], x[..., -1] > 0.5
+
+
 def make_pooling(name: str, *, num_queries: int = 1, num_heads: int = 4, out_dim: int | None = None) -> nn.Module:
     """The pooling module called ``name`` (one of :data:`POOLINGS`)."""
     if name == "mean":
