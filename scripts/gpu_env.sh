@@ -8,3 +8,5 @@ cp -r mjx_hj/* .gpu_src/mjx_hj/
 for room in envs train eval; do rm -rf .gpu_src/mjx_hj/$room; cp -r $room .gpu_src/mjx_hj/$room; done
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1
 mjxhj() { python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys.argv[1:]))" "$@"; }
+# Shipped weights (GT filters, the encoder and its precomputed text states) beside the copy.
+ln -sfn "$PWD/checkpoints" .gpu_src/checkpoints

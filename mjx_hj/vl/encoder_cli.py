@@ -2,6 +2,7 @@
 
     mjx-hj encoder pretrain --out DIR [--scenes 4000] [--steps 1200] [--seed 0]
     mjx-hj encoder probe [--dir checkpoints/encoder] [--scenes 1000] [--seed 1]
+    mjx-hj encoder text-states [--out checkpoints/encoder/text_states.npz]
 
 ``pretrain`` renders the catalogue scenes, trains the image tower against the frozen MiniLM
 (:func:`mjx_hj.vl.default_encoder.pretrain`) and writes ``weights.safetensors`` and
@@ -9,6 +10,8 @@
 ``checkpoints/encoder/`` (the weights byte for byte on the same machine and seed; the
 config's timings and hardware record differ per run). ``probe`` prints the linear probes and
 retrieval of an encoder directory, and its encode latency, as JSON (:mod:`mjx_hj.vl.probes`).
+``text-states`` runs the live MiniLM on every template constraint and writes the precomputed
+states the default encoder reads (:mod:`mjx_hj.vl.text_states`).
 """
 
 from __future__ import annotations
@@ -43,6 +46,19 @@ def _probe(args: argparse.Namespace) -> int:
     return 0
 
 
+def _text_states(args: argparse.Namespace) -> int:
+    from mjx_hj.outputs import check_output_file
+    from mjx_hj.vl import default_encoder, text_states
+
+    out = args.out or default_encoder.shipped_text_states()
+    check_output_file(out, option="--out")
+    tower = default_encoder.MiniLM(precomputed=None)
+    texts = text_states.template_texts()
+    text_states.write_text_states(out, texts, tower.live_states, tower.sha256)
+    print(f"wrote {out}: MiniLM states of {len(texts)} template constraints (MiniLM sha256 {tower.sha256[:12]})")
+    return 0
+
+
 def register(commands, bench) -> None:
     """Add ``encoder pretrain`` and ``encoder probe`` to the hub (``bench`` is unused)."""
     parser = commands.add_parser("encoder", help="the default embedded vision-language encoder")
@@ -59,3 +75,6 @@ def register(commands, bench) -> None:
     probe.add_argument("--scenes", type=int, default=1000, help="held-out one-object scenes (default 1000)")
     probe.add_argument("--seed", type=int, default=1, help="scene seed (default 1: not a pretraining seed)")
     probe.set_defaults(func=_probe)
+    states = sub.add_parser("text-states", help="precompute MiniLM's states of every template constraint")
+    states.add_argument("--out", default=None, help="output .npz (default: the shipped checkpoints/encoder/text_states.npz)")
+    states.set_defaults(func=_text_states)
