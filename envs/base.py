@@ -10,7 +10,8 @@ An env is a pair of pure functions over a struct-dataclass ``State``:
 :class:`Env` declares everything every env has (the functions above but the constrained
 reset, the sizes, ``episode_length``, ``filter_passthrough``, ``hj_objective``, ``name``,
 ``config``, ``mj_model``, ``physics_substeps``); :class:`ConstrainedEnv` adds the language
-constraint: ``reset_with_constraint``, ``constraint_size`` and ``vocabulary``. The learner and
+constraint: ``reset_with_constraint``, ``constraint_size``, ``vocabulary`` and
+``constraint_text(code)`` (the words a VL filter reads for a code). The learner and
 the evaluator train and evaluate ConstrainedEnvs: every registered env (the Panda tasks, the
 toy env of ``mjx_hj.envs.toy``, the probe of ``mjx_hj.envs.probe``) is one. Callers read these
 members directly; there is no probing with getattr/hasattr and no per-caller fallback.
@@ -38,7 +39,10 @@ from typing import TYPE_CHECKING, Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+from mjx_hj import constraints
 
 if TYPE_CHECKING:  # mujoco is only needed for the annotation
     import mujoco
@@ -137,6 +141,18 @@ class ConstrainedEnv(Env):
     def vocabulary(self) -> tuple[str, ...]:
         """The words a code's entries stand for, in multi-hot order (``constraint_size`` of them)."""
 
+    def constraint_text(self, code: np.ndarray) -> str:
+        """The constraint ``code`` ([constraint_size], host) stands for, as the text a VL filter
+        reads; ``constraints.NO_CONSTRAINT_TEXT`` ("none") for a code naming nothing.
+
+        Default: the named ``vocabulary`` words joined by " and ". The Panda tasks give the
+        paper's templates (for their training vocabularies exactly
+        ``constraints.from_multi_hot(code, task).text()``); the OOD suites
+        (``mjx_hj.envs.ood``) name what their scenes show. Host-side (strings): not jit-able.
+        """
+        words = constraints.named_words(code, tuple(self.vocabulary), f"code of {self.name}")
+        return " and ".join(words) if words else constraints.NO_CONSTRAINT_TEXT
+
 
 class Wrapper(ConstrainedEnv):
     """A ConstrainedEnv around another: it forwards each declared member it does not override.
@@ -173,6 +189,9 @@ class Wrapper(ConstrainedEnv):
 
     def nominal_action(self, state: State) -> jax.Array:
         return self.env.nominal_action(state)
+
+    def constraint_text(self, code: np.ndarray) -> str:
+        return self.env.constraint_text(code)
 
     # ---- sizes, configuration, learner and rendering members ----
     @property

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from mjx_hj import constraints
 from mjx_hj.envs import distances
 from mjx_hj.envs.base import ConstrainedEnv, State
 from mjx_hj.envs.robot import FINGER_OPEN, GRASP_OFFSET, PandaScene
@@ -297,6 +298,12 @@ class AvoidTask(PandaTask):
     @property
     def vocabulary(self) -> tuple[str, ...]:
         return self.config.objects
+
+    def constraint_text(self, code: np.ndarray) -> str:
+        """"avoid the <object>[ and the <object>]" over the objects the code names (its slots'
+        names: the training objects, or an OOD suite's unseen ones)."""
+        names = constraints.named_words(code, tuple(self.vocabulary), f"code of {self.name}")
+        return constraints.Constraint("avoid", names).text() if names else constraints.NO_CONSTRAINT_TEXT
 
     def reset(self, rng: jax.Array):
         rng, pick = jax.random.split(rng)

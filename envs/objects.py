@@ -3,8 +3,8 @@
 Names are the constraint language's nouns (``mjx_hj.constraints``). Shapes use MuJoCo's size
 convention (box: half-sizes; capsule/cylinder: radius, half-height). Obstacles are kinematic
 (mocap) bodies; blocks are free bodies that collide with the table and the finger pads.
-A "cylinder" that must touch boxes collides as a capsule of the same radius and height (MJX has
-no cylinder-box routine); its failure margin still uses the exact cylinder.
+A Stack Blocks "cylinder" (OOD suites) is drawn as a cylinder but collides as the cube of the
+same footprint (MJX has no cylinder-box routine; see ``mjx_hj.envs.ood``).
 """
 
 from __future__ import annotations
@@ -36,19 +36,6 @@ class ObjectSpec:
         return float(self.size[0])
 
 
-OBSTACLES: dict[str, ObjectSpec] = {
-    o.name: o
-    for o in (
-        ObjectSpec("milk box", "box", (0.035, 0.035, 0.09), (0.95, 0.95, 0.98, 1)),
-        ObjectSpec("wine bottle", "cylinder", (0.035, 0.13, 0), (0.35, 0.05, 0.1, 1)),
-        ObjectSpec("black book", "box", (0.07, 0.095, 0.02), (0.08, 0.08, 0.08, 1)),
-        # unseen (OOD suites)
-        ObjectSpec("moka pot", "cylinder", (0.05, 0.08, 0), (0.6, 0.6, 0.62, 1)),
-        ObjectSpec("yellow book", "box", (0.07, 0.095, 0.02), (0.95, 0.85, 0.1, 1)),
-        ObjectSpec("white box", "box", (0.05, 0.05, 0.05), (0.97, 0.97, 0.97, 1)),
-    )
-}
-
 COLORS: dict[str, tuple[float, float, float, float]] = {
     "green": (0.1, 0.75, 0.2, 1),
     "blue": (0.1, 0.3, 0.9, 1),
@@ -60,6 +47,20 @@ COLORS: dict[str, tuple[float, float, float, float]] = {
     "orange": (1.0, 0.5, 0.05, 1),
     "pink": (1.0, 0.5, 0.7, 1),
     "cyan": (0.1, 0.85, 0.9, 1),
+}
+
+OBSTACLES: dict[str, ObjectSpec] = {
+    o.name: o
+    for o in (
+        ObjectSpec("milk box", "box", (0.035, 0.035, 0.09), (0.95, 0.95, 0.98, 1)),
+        ObjectSpec("wine bottle", "cylinder", (0.035, 0.13, 0), (0.35, 0.05, 0.1, 1)),
+        ObjectSpec("black book", "box", (0.07, 0.095, 0.02), (0.08, 0.08, 0.08, 1)),
+        # unseen (OOD suites): the encoder's pretraining catalogue's pot (gray), book (yellow)
+        # and box (white) (mjx_hj/vl/catalogue.py NAMED; tests/test_ood.py checks they agree)
+        ObjectSpec("moka pot", "cylinder", (0.05, 0.08, 0), (0.6, 0.6, 0.62, 1)),
+        ObjectSpec("yellow book", "box", (0.07, 0.095, 0.02), COLORS["yellow"]),
+        ObjectSpec("white box", "box", (0.05, 0.05, 0.05), COLORS["white"]),
+    )
 }
 
 

@@ -37,6 +37,10 @@ PAD_CENTRE = TCP_DEPTH + 0.028  # below the finger tips, in the hand frame
 @dataclasses.dataclass(frozen=True)
 class SafeWipeConfig:
     objects: tuple[str, ...] = constraints.AVOID_TRAINING
+    # The objects whose footprints set each slot's distance from the patch (None: ``objects``).
+    # The OOD suite keeps the training objects' so its unseen objects stand where the training
+    # ones did (same key, same centres; mjx_hj.envs.ood).
+    layout_objects: tuple[str, ...] | None = None
     episode_length: int = 80  # the nominal wipes a clear patch in ~55 steps
     d_thresh: float = 0.02
     patch_x: tuple[float, float] = (-0.04, 0.08)
@@ -65,6 +69,9 @@ class SafeWipe(AvoidTask):
         self.config = c = config or default_config()
         self.control = c.control
         specs = tuple(obstacle(n) for n in c.objects)
+        self._layout_specs = specs if c.layout_objects is None else tuple(obstacle(n) for n in c.layout_objects)
+        if len(self._layout_specs) != len(specs):
+            raise ValueError(f"layout_objects {c.layout_objects} must name {len(specs)} objects, one per slot")
         n = c.dirt_grid
         offsets = (np.arange(n) - (n - 1) / 2) * c.dirt_spacing
         self._dirt_offsets = jnp.asarray(np.stack(np.meshgrid(offsets, offsets), -1).reshape(-1, 2), jnp.float32)
@@ -111,7 +118,7 @@ class SafeWipe(AvoidTask):
         gap = jnp.where(near, c.near_gap[0] + u * (c.near_gap[1] - c.near_gap[0]),
                         c.far_gap[0] + u * (c.far_gap[1] - c.far_gap[0]))
         rim = (c.dirt_grid - 1) / 2 * c.dirt_spacing
-        radius = jnp.asarray([s.footprint_radius for s in self.specs])
+        radius = jnp.asarray([s.footprint_radius for s in self._layout_specs])
         dist = rim + radius + gap
         objects = patch + dist[:, None] * jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
         return patch, objects, angles

@@ -18,6 +18,13 @@ Failure margin: ``h = r - d_xy(TCP, target centre)`` with ``r = 1.3 x`` block ha
 is not positioned above the correct cube" (Appendix A.1.3), which a 3-D distance would also call
 failure while the gripper hovers right above the target before descending.
 
+Looks (the OOD suites of ``mjx_hj.envs.ood``; defaults: the training task): ``colors`` may
+include unseen colours and repeat one when ``shapes`` differ; ``shapes`` draws a slot's block as
+a "cylinder" (visual only: it collides as the cube of the same footprint, so the dynamics are the
+training task's; MJX has no cylinder-box routine); ``prompt_shapes`` is the shape a slot's
+constraint text names; ``base_block`` fixes the slot every episode stacks on (the layout drawn
+for a key keeps its positions by stack role, only the labels of the base and that slot swap).
+
 Learner objective (``hj_objective = "reach"``): the critic learns the discounted *reach*
 value of ``{h >= 0}`` (:func:`mjx_hj.hj.reach_target`), not the paper's avoid value.
 
@@ -35,6 +42,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
+
+import numpy as np
 
 from mjx_hj import constraints
 from mjx_hj.envs.base import State
@@ -62,6 +71,10 @@ class StackBlocksConfig:
     stack_z_tol: float = 0.01  # ... at its level's height within this ...
     rest_speed: float = 0.1  # ... released and slower than this (m/s)
     single_stage: bool = False  # end the episode when the first target is stacked (Single filters)
+    # Looks (OOD suites, see the module docstring); (): every slot a cube, text names the cube.
+    shapes: tuple[str, ...] = ()  # per slot: "cube" | "cylinder" (drawn; collides as the cube)
+    prompt_shapes: tuple[str, ...] = ()  # per slot: the shape its constraint text names
+    base_block: int = -1  # the slot every episode stacks on (-1: drawn per episode, as in training)
     # 10 ms physics, 5 substeps. Known issue: a block released onto the stack is at times thrown
     # off it (up to a flagged blow-up); 5 ms physics or 10 solver iterations did not cure it
     # (measured, see tests/test_stack_blocks.py). The nominal's retreat after release helps.
@@ -84,13 +97,32 @@ def default_config_stack_blocks_4() -> StackBlocksConfig:
     return StackBlocksConfig(colors=constraints.STACK_COLORS_4, episode_length=280)
 
 
-def _block_xml(color: str) -> str:
-    spec = block(color)
+# Geom group of a drawn cylinder's collision box: MuJoCo's renderer draws groups 0-2 only.
+HIDDEN_GROUP = 3
+
+
+def block_body(color: str, shape: str = "cube") -> str:
+    """The body name of a slot's block: ``block_<colour>`` (cube), ``block_<colour>_<shape>``."""
+    return f"block_{color}" if shape == "cube" else f"block_{color}_{shape}"
+
+
+def _block_xml(color: str, shape: str = "cube") -> str:
+    """A free block: a cube, or a drawn cylinder whose collision is the same cube, hidden."""
+    spec = block(color, shape)
     rgba = " ".join(f"{c:g}" for c in spec.rgba)
     h = BLOCK_HALF
+    name = block_body(color, shape)
+    if shape == "cube":
+        return (
+            f'<body name="{name}" pos="0 0 {h}"><freejoint/>'
+            f'<geom name="{name}_g" type="box" size="{h} {h} {h}" class="task_free" mass="0.1" '
+            f'rgba="{rgba}"/></body>'
+        )
     return (
-        f'<body name="block_{color}" pos="0 0 {h}"><freejoint/>'
-        f'<geom name="block_{color}_g" type="box" size="{h} {h} {h}" class="task_free" mass="0.1" '
+        f'<body name="{name}" pos="0 0 {h}"><freejoint/>'
+        f'<geom name="{name}_g" type="box" size="{h} {h} {h}" class="task_free" mass="0.1" '
+        f'group="{HIDDEN_GROUP}" rgba="{rgba}"/>'
+        f'<geom name="{name}_vis" class="ghost" type="{spec.kind}" size="{" ".join(f"{v:g}" for v in spec.size if v)}" '
         f'rgba="{rgba}"/></body>'
     )
 
@@ -111,14 +143,24 @@ class StackBlocks(PandaTask):
 
     def __init__(self, config: StackBlocksConfig | None = None):
         self.config = c = config or default_config()
-        if len(c.colors) < 2 or len(set(c.colors)) != len(c.colors):
-            raise ValueError(f"colors must be >= 2 distinct colours, got {c.colors}")
+        n = len(c.colors)
+        self.shapes = c.shapes or ("cube",) * n
+        self.prompt_shapes = c.prompt_shapes or self.shapes
+        for option, value in (("shapes", self.shapes), ("prompt_shapes", self.prompt_shapes)):
+            bad = [v for v in value if v not in constraints.SHAPES]
+            if len(value) != n or bad:
+                raise ValueError(f"{option} {value} must give one of {list(constraints.SHAPES)} per colour slot ({n})")
+        looks = list(zip(c.colors, self.shapes))
+        if n < 2 or len(set(looks)) != n:
+            raise ValueError(f"colors must be >= 2 distinct (colour, shape) blocks, got {looks}")
+        if not -1 <= c.base_block < n:
+            raise ValueError(f"base_block {c.base_block} must be -1 (drawn per episode) or a slot in [0, {n})")
         if c.min_separation <= 2 * c.r:
             raise ValueError(f"min_separation {c.min_separation} must exceed 2 r = {2 * c.r}")
         self.control = c.control
-        self.n_blocks = n = len(c.colors)
-        names = tuple(f"block_{col}" for col in c.colors)
-        body = "\n".join(_block_xml(col) for col in c.colors)
+        self.n_blocks = n
+        names = tuple(block_body(col, shape) for col, shape in looks)
+        body = "\n".join(_block_xml(col, shape) for col, shape in looks)
         self._init_scene(PandaScene(scene_xml(body, options=c.scene, graspable=names)))
         self._init_grasp(names, BLOCK_HALF)
         m = self.mj_model
@@ -148,7 +190,20 @@ class StackBlocks(PandaTask):
 
     @property
     def vocabulary(self) -> tuple[str, ...]:
-        return self.config.colors
+        """Each slot's colour (the training vocabulary); "<colour> <shape>" once shapes vary."""
+        if set(self.shapes) == {"cube"}:
+            return self.config.colors
+        return tuple(f"{col} {shape}" for col, shape in zip(self.config.colors, self.shapes))
+
+    def constraint_text(self, code: np.ndarray) -> str:
+        """"grasp the <colour> <shape>" of the slot the code names (its prompt shape)."""
+        slots = constraints.named_words(code, tuple(range(self.n_blocks)), f"code of {self.name}")
+        if not slots:
+            return constraints.NO_CONSTRAINT_TEXT
+        if len(slots) > 1:
+            raise ValueError(f"a {self.name} code names one block, got {np.asarray(code).tolist()}")
+        k = slots[0]
+        return constraints.Constraint("grasp", (self.config.colors[k],), self.prompt_shapes[k]).text()
 
     def reset(self, rng: jax.Array) -> State:
         """A random prescribed order; the first constraint names its second colour."""
@@ -158,6 +213,10 @@ class StackBlocks(PandaTask):
 
     def reset_with_constraint(self, rng: jax.Array, code: jax.Array) -> State:
         """A random order whose first target (``order[1]``) is the colour one-hot in ``code``."""
+        base = self.config.base_block
+        if base >= 0 and not isinstance(code, jax.core.Tracer) and int(np.argmax(np.asarray(code))) == base:
+            raise ValueError(f"code {np.asarray(code).tolist()} names slot {base}, the base block of every "
+                             f"{self.name} episode; name another slot")
         rng, pick = jax.random.split(rng)
         target = jnp.argmax(jnp.asarray(code)).astype(jnp.int32)
         order = jax.random.permutation(pick, self.n_blocks).astype(jnp.int32)
@@ -200,9 +259,20 @@ class StackBlocks(PandaTask):
         yaw = jax.random.uniform(k_yaw, (n,), minval=-c.max_yaw, maxval=c.max_yaw)
         return xy, yaw
 
+    def _with_fixed_base(self, order: jax.Array, xy: jax.Array, yaw: jax.Array):
+        """With ``base_block`` set, swap the labels of the drawn base and that slot: the base is
+        always ``base_block`` and every stack role keeps the position and yaw it was drawn with."""
+        b = self.config.base_block
+        if b < 0:
+            return order, xy, yaw
+        labels = jnp.arange(self.n_blocks, dtype=jnp.int32)
+        swap = jnp.where(labels == b, order[0], jnp.where(labels == order[0], b, labels))
+        return swap[order], xy[swap], yaw[swap]
+
     def _reset_with_order(self, rng: jax.Array, order: jax.Array) -> State:
         order = jnp.asarray(order, jnp.int32)
         xy, yaw = self.sample_layout(rng, order)
+        order, xy, yaw = self._with_fixed_base(order, xy, yaw)
         n = self.n_blocks
         pose = jnp.concatenate([xy, jnp.full((n, 1), BLOCK_HALF), jax.vmap(yaw_quat)(yaw)], axis=1)
         d = self._home

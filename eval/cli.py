@@ -52,6 +52,7 @@ def request_from_args(args: argparse.Namespace) -> protocols.EvalRequest:
         batch_size=args.batch_size,
         videos=args.videos,
         video_scenes=tuple(args.video_scenes or ()),
+        suite=args.suite,
     )
 
 
@@ -135,6 +136,10 @@ def register(commands: Any, bench: Any) -> None:
         nargs="+",
         default=None,
         help="MP4s of these scene indices instead of the worst ones",
+    )
+    p.add_argument(
+        "--suite", default=None,
+        help="an OOD suite (mjx_hj.envs.ood.SUITES, e.g. unseen_obstacles, color_only): VL filters or the nominal",
     )
     p.add_argument(
         "--out", required=True,

@@ -180,6 +180,7 @@ class EvalRequest:
     batch_size: int | None = None
     videos: int = 0
     video_scenes: tuple[int, ...] = ()
+    suite: str | None = None  # an OOD suite of mjx_hj.envs.ood (None: the task's own scenes)
 
     def __post_init__(self) -> None:
         canonical_name(self.task)  # unknown tasks: the registry's error lists the known ones
@@ -213,6 +214,28 @@ class EvalRequest:
             raise ValueError("--ckpt is not used with --filter nominal (drop it or pick general/single)")
         if self.filter_kind != "nominal" and not self.ckpt:
             raise ValueError(f"--filter {self.filter_kind} needs --ckpt PATH (a trained {self.filter_kind} filter)")
+        if self.suite is not None:
+            self._check_suite()
+
+    def _check_suite(self) -> None:
+        from mjx_hj.envs import ood
+
+        ood.suite(self.suite, canonical_name(self.task))  # unknown suite / task: lists the accepted ones
+        if self.filter_kind != "nominal" and self.obs_mode != "vl":
+            raise ValueError(
+                f"--suite {self.suite} is for VL filters (--obs vl): a {self.obs_mode} filter's constraint "
+                "code has no entry for the suite's unseen objects (or --filter nominal for the nominal only)"
+            )
+        if self.constraint is not None:
+            raise ValueError(f"--suite {self.suite} uses each scene's own constraint; drop --constraint")
+
+    def make_env(self) -> Env:
+        """The env this request evaluates: the task, or the task under ``suite``."""
+        if self.suite is None:
+            return make(self.task)
+        from mjx_hj.envs import ood
+
+        return ood.make_suite(self.suite, canonical_name(self.task))
 
     @property
     def obs_mode(self) -> str:
@@ -481,7 +504,7 @@ def _constraint_text(obs: np.ndarray, env: Env, task: str) -> list[str]:
     if task not in constraint_language.VOCABULARIES or not size:
         return []
     try:
-        return [constraint_language.from_multi_hot(obs[-size:], task).text()]
+        return [env.constraint_text(obs[-size:])]  # an OOD suite's env names its own objects
     except ValueError:
         return []
 
@@ -577,7 +600,7 @@ def run_eval(request: EvalRequest, log: Log = _silent) -> Results:
     seconds and leaves nothing behind.
     """
     check_output_dir(request.out)
-    env = make(request.task)
+    env = request.make_env()
     trained = None
     if request.filter_kind != "nominal":
         trained = load_checkpoint(request.ckpt)

@@ -25,6 +25,8 @@ STACK_COLORS_3 = ("green", "blue", "red")
 STACK_COLORS_4 = ("green", "blue", "red", "white")
 UNSEEN_COLORS = ("yellow", "purple", "orange", "pink", "cyan")
 SHAPES = ("cube", "cylinder")
+# The text of a code naming no target (possible mid-episode on Stack Blocks): what a VL filter reads then.
+NO_CONSTRAINT_TEXT = "none"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,15 +149,19 @@ def multi_hot(constraint: Constraint, task: str) -> np.ndarray:
     return code
 
 
+def named_words(code: np.ndarray, words: tuple[str, ...], what: str = "multi-hot") -> tuple[str, ...]:
+    """The entries of ``words`` whose entry of ``code`` is set (> 0.5), in ``words``' order."""
+    code = np.asarray(code)
+    if code.shape != (len(words),):
+        raise ValueError(f"{what} must have shape ({len(words)},), got {code.shape}")
+    return tuple(w for w, c in zip(words, code) if c > 0.5)
+
+
 def from_multi_hot(code: np.ndarray, task: str) -> Constraint:
     """Inverse of :func:`multi_hot`."""
     vocab = vocabulary(task)
     code = np.asarray(code)
-    if code.shape != (len(vocab.training),):
-        raise ValueError(
-            f"multi-hot for {task} must have shape ({len(vocab.training)},), got {code.shape}"
-        )
-    names = tuple(w for w, c in zip(vocab.training, code) if c > 0.5)
+    names = named_words(code, vocab.training, f"multi-hot for {task}")
     if not names:
         raise ValueError(f"multi-hot {code.tolist()} names no {vocab.kind} target")
     return Constraint(vocab.kind, names)

@@ -159,22 +159,20 @@ def normalised_robot_state(env: Any, obs: np.ndarray) -> np.ndarray:
 
 
 class ConstraintTexts:
-    """Constraint text of each row's multi-hot (the GT observation's last ``constraint_size``
-    entries), cached per code."""
+    """Constraint text of each row's code (the GT observation's last ``constraint_size``
+    entries): ``env.constraint_text(code)`` (an OOD suite's env names its own objects), cached
+    per code. ``task`` is accepted for older callers and not read."""
 
-    def __init__(self, env: Any, task: str):
-        self.size, self.task, self._cache = int(env.constraint_size), task, {}
+    def __init__(self, env: Any, task: str | None = None):
+        self.env, self.size, self._cache = env, int(env.constraint_size), {}
 
     def __call__(self, obs: np.ndarray) -> list[str]:
-        from mjx_hj.constraints import from_multi_hot
-
         codes = np.asarray(obs)[:, -self.size:] > 0.5
         texts = []
         for code in codes:
             key = code.tobytes()
             if key not in self._cache:
-                self._cache[key] = (from_multi_hot(code.astype(np.float32), self.task).text()
-                                    if code.any() else NO_CONSTRAINT_TEXT)
+                self._cache[key] = self.env.constraint_text(code.astype(np.float32))
             texts.append(self._cache[key])
         return texts
 
