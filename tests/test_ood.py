@@ -355,8 +355,13 @@ def test_agent_view_shows_the_new_colour(name, task):
 
 # ---- rollouts (slow) -------------------------------------------------------------------------
 
+# One avoid suite and the largest Stack Blocks scene: every other pair shares their code paths
+# (geom_color's stepping is checked against Stack Blocks-3 below); each pair costs a compile.
+STEPPED = [("unseen_obstacles", "safe_grab"), ("color_only", "stack_blocks_4")]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name,task", PAIRS)
+@pytest.mark.parametrize("name,task", STEPPED)
 def test_suite_envs_step_without_nans(name, task):
     env = env_of(name, task)
     step = jax.jit(jax.vmap(lambda st: env.step(st, env.nominal_action(st))))
