@@ -171,6 +171,9 @@ class FilterSpec:
         if (self.obs_mode == "vl") != (self.vl is not None):
             raise ValueError(f"obs_mode {self.obs_mode!r} with vl={self.vl!r}: a VL filter (and only a VL "
                              "filter) records its encoder, pooling and views in 'vl'")
+        if self.vl is not None and self.obs_size != self.vl.token_dim:
+            raise ValueError(f"obs_size={self.obs_size} of a VL filter must be its latents' width "
+                             f"vl.token_dim={self.vl.token_dim}")
         if self.kind not in FILTER_KINDS:
             raise ValueError(f"kind {self.kind!r} is not one of {list(FILTER_KINDS)}")
         if self.storage_dtype not in STORAGE_DTYPES:
@@ -206,17 +209,49 @@ class FilterSpec:
             raise ValueError(f"filter spec has missing fields {missing} / unknown fields {unknown}")
         return cls(**values)
 
+    @property
+    def network_pooling(self) -> str | None:
+        """The networks' own pooling: ``"attention"`` for an attention-pooled VL filter, else None."""
+        return "attention" if self.vl is not None and self.vl.pooling == "attention" else None
+
+    @property
+    def input_shape(self) -> tuple[int, ...]:
+        """The shape of one input ``z`` (no batch dims): ``(obs_size,)``, or for attention pooling
+        :func:`mjx_hj.vl.pooling.filter_input`'s ``(num_tokens, token_dim + 1)`` (``obs_size`` is
+        then the pooled width, ``token_dim``)."""
+        if self.network_pooling == "attention":
+            return (self.vl.num_tokens, self.vl.token_dim + 1)
+        return (self.obs_size,)
+
     def actor(self) -> Actor:
-        return Actor(self.action_size, self.hidden_size, self.depth)
+        return Actor(self.action_size, self.hidden_size, self.depth, pooling=self.network_pooling)
 
     def critic(self) -> TwinCritic:
-        return TwinCritic(self.hidden_size, self.depth)
+        return TwinCritic(self.hidden_size, self.depth, pooling=self.network_pooling)
+
+
+def check_encoder(spec: FilterSpec, given: VLSpec, where: str = "this filter") -> None:
+    """Refuse to feed a VL filter latents of another encoder, pooling or render setting.
+
+    ``given`` describes the encoder at hand (e.g. built from the latents' metadata or the
+    deployed encoder); raises a ValueError naming both encoders and every differing field.
+    """
+    if spec.vl is None:
+        raise ValueError(f"{where} is a {spec.obs_mode} filter: it takes no encoder latents "
+                         f"(given encoder {given.encoder!r})")
+    differ = spec.vl.differences(given)
+    if differ:
+        raise ValueError(
+            f"{where} was trained on encoder {spec.vl.encoder!r} ({spec.vl.encoder_id}, pooling "
+            f"{spec.vl.pooling}, {spec.vl.image_size} px), not on the given encoder {given.encoder!r} "
+            f"({given.encoder_id}, pooling {given.pooling}, {given.image_size} px): " + "; ".join(differ)
+        )
 
 
 def init_params(spec: FilterSpec, key: jax.Array) -> tuple[Any, Any]:
     """Fresh (actor, critic) parameters of one filter for ``spec``."""
     ka, kc = jax.random.split(key)
-    z = jnp.zeros((spec.obs_size,), jnp.float32)
+    z = jnp.zeros(spec.input_shape, jnp.float32)
     a = jnp.zeros((spec.action_size,), jnp.float32)
     return spec.actor().init(ka, z), spec.critic().init(kc, z, a)
 

@@ -75,7 +75,7 @@ def test_cli_train_toy_then_resume_and_errors(tmp_path, capsys):
     assert main(["train", "--task", "nope", "--out", out]) == 2
     assert "'nope'" in capsys.readouterr().err
     assert main(["train", "--task", "toy", "--obs", "vl", "--out", out]) == 2
-    assert "accepted: ['gt']" in capsys.readouterr().err
+    assert "task 'toy' has no camera views to encode" in capsys.readouterr().err
 
 
 def test_cli_bench_learner_json(capsys):

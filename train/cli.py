@@ -1,14 +1,18 @@
 """``mjx-hj train``, ``mjx-hj sweep``, ``mjx-hj curves`` and ``mjx-hj bench learner``.
 
     mjx-hj train --task safe_grab --obs gt --filter general --out runs/grab [--resume]
+    mjx-hj train --task safe_grab --obs vl --latents latents/grab [--pooling attention] --out runs/grab_vl
     mjx-hj train --task toy --filter single --out runs/toy --epochs 100 --num-envs 64
     mjx-hj sweep --task toy --out runs/sweep --vary discount=linear:0.5:0.99,constant:0.99 --vary seed=1,2
     mjx-hj bench learner [--task safe_grab] [--json]
 
 Every :class:`~mjx_hj.train.config.TrainConfig` field is an option (``--critic-lr``,
 ``--num-envs``, ...) with the paper's value as default; the config checks every value. Tasks
-come from the registry (``mjx_hj.envs.make``; ``toy`` is the DriftingBoat toy env). Errors are
-raised, never caught here: the ``mjx-hj`` hub prints them as one line (exit code 2).
+come from the registry (``mjx_hj.envs.make``; ``toy`` is the DriftingBoat toy env). ``--obs vl``
+trains on a latent dataset of ``mjx-hj latents`` (:mod:`mjx_hj.train.offline`; ``--distill-from``:
+:mod:`mjx_hj.train.distill`); the collection options (``--num-envs``, ``--collect-steps``, ...) do
+not apply there. Errors are raised, never caught here: the ``mjx-hj`` hub prints them as one line
+(exit code 2).
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from mjx_hj.hardware import best_time_s, describe, hardware_info
 from mjx_hj.train.config import TrainConfig
 
 SET_BY_NAMED_OPTIONS = ("task", "obs_mode", "filter_kind")  # --task / --obs / --filter
-BUILT_OBS_MODES = ("gt",)  # of mjx_hj.trained.OBS_MODES, what --obs may choose for MJX tasks now
+BUILT_OBS_MODES = ("gt", "vl")  # of mjx_hj.trained.OBS_MODES, what --obs may choose for MJX tasks
+VL_OPTIONS = ("latents", "encoder", "pooling", "distill_from")  # train --obs vl only
 
 
 def _option_type(field: dataclasses.Field):
@@ -62,13 +67,12 @@ def add_config_options(parser: argparse.ArgumentParser) -> None:
 
 def obs_mode_for(task: str, requested: str) -> str:
     """The observation mode of ``task``: the toy env observes its own state (``toy``); the MJX
-    tasks take ``--obs``, of which only the GT path is built."""
+    tasks take ``--obs`` (``gt``, or ``vl``: trained on cached latents)."""
     if requested not in BUILT_OBS_MODES:
-        raise ValueError(
-            f"--obs {requested!r}: the VL path (pooled latents from mjx_hj.encoders) is not built "
-            f"yet; accepted: {list(BUILT_OBS_MODES)}"
-        )
+        raise ValueError(f"--obs {requested!r} is not one of {list(BUILT_OBS_MODES)}")
     native = envs.native_obs_mode(task)
+    if requested == "vl" and native != "gt":
+        raise ValueError(f"--obs vl: task {task!r} has no camera views to encode (VL filters need a Panda task)")
     return requested if native == "gt" else native
 
 
@@ -88,15 +92,38 @@ def check_train_options(args: argparse.Namespace) -> None:
         validation.in_range("--time-limit", args.time_limit, 0.0, low_open=True)
 
 
+def offline_source(args: argparse.Namespace, config: TrainConfig):
+    """The latents (and teacher) of ``--obs vl``; None for GT training, which refuses VL options."""
+    from mjx_hj.train.offline import OfflineSource
+
+    given = [name for name in VL_OPTIONS if getattr(args, name, None) is not None]
+    if config.obs_mode != "vl":
+        if given:
+            flags = ", ".join("--" + name.replace("_", "-") for name in given)
+            raise ValueError(f"{flags}: only for --obs vl (training on cached latents)")
+        return None
+    if args.latents is None:
+        raise ValueError("--obs vl needs --latents DIR (a latent dataset of `mjx-hj latents`)")
+    return OfflineSource(args.latents, pooling=args.pooling or "mean", encoder=args.encoder,
+                         distill_from=args.distill_from)
+
+
 def run_train(args: argparse.Namespace) -> int:
     from mjx_hj.train.loop import check_out_dir, train
 
     config = config_from_args(args)
     check_train_options(args)
+    source = offline_source(args, config)
     check_out_dir(args.out, args.resume)
     env = envs.make(args.task)
-    train(env, config, out_dir=args.out, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after,
-          time_limit_s=args.time_limit)
+    limits = dict(out_dir=args.out, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after,
+                  time_limit_s=args.time_limit)
+    if source is None:
+        train(env, config, **limits)
+    else:
+        from mjx_hj.train.offline import train_offline
+
+        train_offline(env, config, source, **limits)
     print(f"filter saved to {os.path.join(args.out, 'filter')}")
     return 0
 
@@ -241,12 +268,20 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
     ):
         parser = commands.add_parser(name, help=text, description=text)
         parser.add_argument("--task", required=True, help="safe_grab, safe_wipe, stack_blocks_3, stack_blocks_4 or toy")
-        parser.add_argument("--obs", default="gt", help="observation path (gt)")
+        parser.add_argument("--obs", default="gt", help="observation path: gt, or vl (train only: on --latents)")
         parser.add_argument("--out", required=True, help="run directory (checkpoints, logs, filter)")
         parser.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
         parser.add_argument("--quiet", action="store_true", help="no progress bar or summary")
         if name == "train":
             parser.add_argument("--filter", default="general", choices=FILTER_KINDS)
+            vl = parser.add_argument_group("--obs vl (SAC-HJ on a latent dataset of `mjx-hj latents`)")
+            vl.add_argument("--latents", default=None, metavar="DIR", help="the latent dataset directory")
+            vl.add_argument("--encoder", default=None, metavar="SPEC",
+                            help="the encoder the latents must come from (default: whichever built them)")
+            vl.add_argument("--pooling", default=None, metavar="mean|attention",
+                            help="the filter's pooling (default mean; attention needs token latents)")
+            vl.add_argument("--distill-from", default=None, metavar="FILTER",
+                            help="distil this GT General filter instead of SAC-HJ (a baseline)")
             parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                                 help="end this call after that many epochs (checkpointed; --resume continues)")
             parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",

@@ -418,13 +418,20 @@ def run_epochs(
     clock: "Clock",
     loggers: Sequence["EpochLogger"],
     checkpoints: RunCheckpoints | None,
+    env_steps_per_epoch: int | None = None,
 ) -> tuple[MemberState, list[dict[str, Any]]]:
     """The ``epochs`` of ``population`` from ``state``: each one logged, checked for non-finite
     values (:func:`check_finite`, before anything is saved) and checkpointed every
-    ``checkpoint_every`` epochs, at the end, and when ``clock`` runs out (which ends the call)."""
+    ``checkpoint_every`` epochs, at the end, and when ``clock`` runs out (which ends the call).
+
+    ``prog`` is anything with this module's ``Program``'s ``env``, ``epoch(state, hyper, gammas,
+    codes)`` and ``finite`` (the offline learner's program, :mod:`mjx_hj.train.offline`, too);
+    ``env_steps_per_epoch`` (per member; default ``config.env_steps_per_epoch``) is what the
+    speeds count (0 for a fixed dataset)."""
     config = population.configs[0]
     hyper, codes = population.hyper(prog.env.action_size), population.code_array()
-    env_steps, grad_steps = population.size * config.env_steps_per_epoch, population.size * config.grad_steps
+    per_member = config.env_steps_per_epoch if env_steps_per_epoch is None else env_steps_per_epoch
+    env_steps, grad_steps = population.size * per_member, population.size * config.grad_steps
     history: list[dict[str, Any]] = []
     clock.start()
     for epoch in epochs:
@@ -476,11 +483,14 @@ def run_meta(env: Env, population: Population) -> dict[str, Any]:
 
 
 @contextlib.contextmanager
-def run_directory(out_dir: str | os.PathLike, env: Env, population: Population, resume: bool):
+def run_directory(out_dir: str | os.PathLike, env: Env, population: Population, resume: bool,
+                  extra_meta: dict[str, Any] | None = None):
     """``out_dir`` (checked by :func:`check_out_dir`) created and its checkpoints opened; a run
-    that fails leaves no empty directories (``out_dir`` or ``checkpoints/``) behind."""
+    that fails leaves no empty directories (``out_dir`` or ``checkpoints/``) behind.
+    ``extra_meta``: more of what the checkpoints record and a resume must match (run_meta's keys
+    and these)."""
     with outputs.output_dir(out_dir, option="out_dir") as path:
-        checkpoints = RunCheckpoints(str(path), run_meta(env, population))
+        checkpoints = RunCheckpoints(str(path), {**run_meta(env, population), **(extra_meta or {})})
         try:
             yield checkpoints
         finally:
@@ -612,8 +622,9 @@ class ProgressBar:
 
     def on_epoch(self, record: EpochRecord) -> None:
         mean = {k: float(np.mean(v)) for k, v in record.metrics.items()}
+        env = f"env/s {record.env_steps_per_s:,.0f} " if record.env_steps_per_s else ""  # none offline
         self.bar.set_postfix_str(
-            f"env/s {record.env_steps_per_s:,.0f} grad/s {record.grad_steps_per_s:,.0f} "
+            f"{env}grad/s {record.grad_steps_per_s:,.0f} "
             f"Lq {mean['critic_loss']:.3g} Lpi {mean['actor_loss']:.3g} "
             f"gamma {mean['gamma']:.3f} alpha {mean['alpha']:.3g} "
             f"V<0 {mean['v_negative_fraction']:.2f}",
@@ -753,8 +764,10 @@ def summary(result: RunResult, epochs: int) -> str:
     ])
 
 
-def filter_spec(env: Env, config: TrainConfig, n_filters: int) -> FilterSpec:
-    return FilterSpec(
+def filter_spec(env: Env, config: TrainConfig, n_filters: int, **overrides: Any) -> FilterSpec:
+    """The spec of a filter trained on ``env`` with ``config``; ``overrides``: FilterSpec fields
+    set otherwise (a VL filter's ``obs_size``, ``vl``, ``config_json``)."""
+    values = dict(
         obs_size=env.observation_size,
         action_size=env.action_size,
         hidden_size=config.hidden_size,
@@ -769,11 +782,14 @@ def filter_spec(env: Env, config: TrainConfig, n_filters: int) -> FilterSpec:
         passthrough_dims=tuple(env.filter_passthrough),
         objective=objective_of(env, config),
     )
+    return FilterSpec(**{**values, **overrides})
 
 
-def trained_filter(env: Env, result: RunResult, member: int | None = None) -> TrainedFilter:
+def trained_filter(env: Env, result: RunResult, member: int | None = None,
+                   spec: dict[str, Any] | None = None) -> TrainedFilter:
     """The filter of one member (``member``), or of all members stacked (``None``; a
-    population of one gives an unstacked filter)."""
+    population of one gives an unstacked filter). ``result``: anything with ``state.training``
+    and ``population``; ``spec``: :func:`filter_spec` overrides."""
     training = jax.device_get(result.state.training)
     if member is None and result.population.size == 1:
         member = 0  # a set of one filter is a plain (unstacked) filter
@@ -783,7 +799,7 @@ def trained_filter(env: Env, result: RunResult, member: int | None = None) -> Tr
     return TrainedFilter(
         jax.tree.map(take, training.actor_params),
         jax.tree.map(take, training.critic_params),
-        filter_spec(env, config, n),
+        filter_spec(env, config, n, **(spec or {})),
     )
 
 

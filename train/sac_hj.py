@@ -88,10 +88,12 @@ def optimizers(hyper: Hyper) -> tuple[optax.GradientTransformation, ...]:
 
 
 def init_training_state(
-    actor: Actor, critic: TwinCritic, obs_size: int, hyper: Hyper, key: jax.Array
+    actor: Actor, critic: TwinCritic, obs_size: int | tuple[int, ...], hyper: Hyper, key: jax.Array
 ) -> TrainingState:
+    """Fresh networks and optimisers; ``obs_size``: the size of ``z``, or its shape (an
+    attention-pooled VL filter's ``(T, D + 1)``)."""
     k_actor, k_critic = jax.random.split(key)
-    z = jnp.zeros((obs_size,), jnp.float32)
+    z = jnp.zeros((obs_size,) if isinstance(obs_size, int) else tuple(obs_size), jnp.float32)
     actor_params = actor.init(k_actor, z)
     critic_params = critic.init(k_critic, z, jnp.zeros((actor.action_size,), jnp.float32))
     log_alpha = jnp.log(hyper.init_alpha)

@@ -1,0 +1,204 @@
+"""VL filters trained offline on cached latents (train/offline.py, train/distill.py, --obs vl).
+
+One real latent build per module (Safe Grab, the ``gt`` encoder, views rendered at 32 px in this
+process): 2 shards of 8 envs x 128 steps of the plain scripted nominal (no exploration noise, no
+recoveries), which drives through the designated objects in most scenes, so some rows have
+``h < 0``; kept as tokens (so mean and attention pooling both train on it), plus one pooled shard
+of the same behaviour (compiled once) for the pooled-only error. Every test here waits for the
+module's Safe Grab compile, so all are marked slow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import mjx_hj  # noqa: F401  (sets XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mjx_hj import envs
+from mjx_hj.cli import main
+from mjx_hj.train.config import TrainConfig
+from mjx_hj.train.offline import OfflineSource, load_table, train_offline
+from mjx_hj.trained import check_encoder, init_params, load, read_spec
+from mjx_hj.vl.latents import LatentBuildConfig, build_latents
+
+pytestmark = pytest.mark.slow
+
+BUILD = dict(task="safe_grab", encoder="gt", shard_size=1024, num_envs=8, steps=128, recovery="none",
+             exploration_noise=0.0, image_size=32)
+# One program shape for every run here (a process compiles it once per pooling and population size).
+SHAPE = dict(grad_steps=100, batch_size=256, hidden_size=64, depth=2)
+SHAPE_ARGS = ["--grad-steps", "100", "--batch-size", "256", "--hidden-size", "64", "--depth", "2"]
+TEACHER = Path(__file__).resolve().parents[1] / "checkpoints" / "safe_grab" / "general"
+
+
+@pytest.fixture(scope="module")
+def latents(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vl_latents")
+    build_latents(LatentBuildConfig(pooling="tokens", transitions=2048, **BUILD), root / "tokens", workers=0)
+    build_latents(LatentBuildConfig(pooling="mean", transitions=1024, **BUILD), root / "mean", workers=0)
+    return root
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make("safe_grab")
+
+
+def config(**change) -> TrainConfig:
+    """1000 gradient steps. A short run's values are dominated by the initial critics' noise
+    (~0.1, against c h ~ 0.01) amplified by the twin minimum over 1 / (1 - gamma) backups, so these
+    tests bootstrap over a short horizon (gamma 0.5) with faster target critics (tau 0.05)."""
+    return TrainConfig(**{**dict(task="safe_grab", obs_mode="vl", epochs=10, checkpoint_every=100,
+                                 discount="constant:0.5", tau=0.05), **SHAPE, **change})
+
+
+def q_by_sign(trained, table) -> tuple[float, float]:
+    """Mean learned Q (dataset actions) over the valid rows with h < 0 and with h > 0."""
+    z, a = jnp.asarray(table.z, jnp.float32), jnp.asarray(table.action, jnp.float32)
+    q = np.asarray(trained.q(z, a))
+    assert np.all(np.isfinite(q))
+    h = table.h.astype(np.float32)
+    return float(q[table.valid & (h < 0)].mean()), float(q[table.valid & (h > 0)].mean())
+
+
+@pytest.fixture(scope="module")
+def general_run(latents, env, tmp_path_factory):
+    out = tmp_path_factory.mktemp("vl_runs") / "general"
+    trained = train_offline(env, config(), OfflineSource(str(latents / "tokens")), out_dir=out, progress=False)
+    return out, trained
+
+
+def test_table_excludes_rows_without_successor(latents, env):
+    table = load_table(OfflineSource(str(latents / "tokens")), env, "safe_grab")
+    assert table.z.shape == (2048, env.observation_size) and table.z.dtype == np.float16
+    # the gt encoder's mean-pooled latent is the GT observation itself
+    np.testing.assert_array_equal(table.z, table.obs)
+    terminal = table.terminal > 0.5
+    no_successor = (table.next_row == np.arange(len(table))) & ~terminal
+    # every segment's last step (8 envs x 2 segments) and every time-limit end lacks a successor
+    assert no_successor.sum() >= 16 and not table.valid[no_successor].any()
+    assert table.excluded["no_successor"] == pytest.approx(no_successor.mean())
+    linked = table.valid & ~terminal
+    np.testing.assert_array_equal(table.h[table.next_row[linked]], table.next_h[linked])
+    assert (table.h[table.valid] < 0).sum() >= 10  # the nominal's collisions are in the data
+
+
+def test_hj_critic_values_unsafe_rows_below_safe_ones(general_run, latents, env):
+    out, trained = general_run
+    loaded = load(out / "filter", task="safe_grab", obs_mode="vl", kind="general")
+    assert loaded.spec.vl.encoder == "gt" and loaded.spec.vl.pooling == "mean"
+    assert loaded.spec.obs_size == env.observation_size == loaded.spec.vl.token_dim
+    assert loaded.spec.passthrough_dims == tuple(env.filter_passthrough)
+    table = load_table(OfflineSource(str(latents / "tokens")), env, "safe_grab")
+    unsafe, safe = q_by_sign(loaded, table)
+    # Q is in units of c h (c = 0.1): a clear gap, not noise around one value
+    assert unsafe < safe - 0.005, (unsafe, safe)
+    history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
+    assert [h["epoch"] for h in history] == list(range(1, 11))
+    assert all(h["metrics"]["gamma"] == [0.5] for h in history)
+    recorded = json.loads(loaded.spec.config_json)["offline"]
+    assert recorded["excluded"]["no_successor"] > 0 and recorded["valid_rows"] < recorded["rows"] == 2048
+
+
+def test_check_encoder_names_both_encoders(general_run):
+    out, _ = general_run
+    spec = read_spec(out / "filter")
+    check_encoder(spec, spec.vl)  # the same encoder passes
+    other = dataclasses.replace(spec.vl, encoder="default", encoder_id="mjx-hj-default-v1", image_size=224)
+    with pytest.raises(ValueError) as err:
+        check_encoder(spec, other)
+    assert "'gt'" in str(err.value) and "'default'" in str(err.value) and "image_size" in str(err.value)
+
+
+def test_interrupted_training_resumes_to_the_same_filter(general_run, latents, env, tmp_path):
+    _, whole = general_run
+    out = tmp_path / "split"
+    source = OfflineSource(str(latents / "tokens"))
+    train_offline(env, config(), source, out_dir=out, progress=False, stop_after=1)
+    with pytest.raises(FileExistsError, match="already holds checkpoints"):
+        train_offline(env, config(), source, out_dir=out, progress=False)
+    resumed = train_offline(env, config(), source, out_dir=out, resume=True, progress=False)
+    for a, b in zip(jax.tree.leaves((whole.actor_params, whole.critic_params)),
+                    jax.tree.leaves((resumed.actor_params, resumed.critic_params))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_cli_errors_are_one_clear_line(latents, tmp_path, capsys):
+    base = ["train", "--task", "safe_grab", "--obs", "vl", "--out", str(tmp_path / "x"), *SHAPE_ARGS]
+    cases = [
+        (["--latents", str(tmp_path / "nowhere")], "no latent dataset there (directory missing)"),
+        (["--latents", str(latents / "tokens"), "--encoder", "default"],
+         "--encoder 'default' differs from the encoder 'gt'"),
+        (["--latents", str(latents / "mean"), "--pooling", "attention"], "build with `mjx-hj latents --pooling tokens`"),
+        (["--latents", str(latents / "tokens"), "--pooling", "max"], "--pooling 'max' is not one of ['mean', 'attention']"),
+        ([], "--obs vl needs --latents DIR"),
+    ]
+    for extra, message in cases:
+        assert main(base + extra) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+    assert main(["train", "--task", "safe_wipe", "--obs", "vl", "--latents", str(latents / "tokens"),
+                 "--out", str(tmp_path / "y")]) == 2
+    assert "of task 'safe_grab', not of --task 'safe_wipe'" in capsys.readouterr().err
+    assert main(["train", "--task", "safe_grab", "--latents", str(latents / "tokens"), "--out", str(tmp_path / "z")]) == 2
+    assert "--latents: only for --obs vl" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_attention_pooled_filter_trains_and_round_trips(latents, env, tmp_path, capsys):
+    out = tmp_path / "attention"
+    argv = ["train", "--task", "safe_grab", "--obs", "vl", "--latents", str(latents / "tokens"), "--encoder", "gt",
+            "--pooling", "attention", "--out", str(out), "--epochs", "10", "--checkpoint-every", "100",
+            "--discount", "constant:0.5", "--tau", "0.05", *SHAPE_ARGS]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "trained 10/10 epochs" in printed and "grad steps/s" in printed and "excluded: no successor" in printed
+    loaded = load(out / "filter", obs_mode="vl")
+    spec = loaded.spec
+    assert spec.vl.pooling == "attention" and spec.input_shape == (1, env.observation_size + 1)
+    assert "pool" in loaded.actor_params["params"] and "pool" in loaded.critic_params["params"]["heads"]
+    table = load_table(OfflineSource(str(latents / "tokens"), pooling="attention"), env, "safe_grab")
+    assert table.z.shape == (2048, 1, env.observation_size + 1)
+    unsafe, safe = q_by_sign(loaded, table)
+    assert unsafe < safe - 0.005, (unsafe, safe)
+    # the runtime filter's calls: one state, and candidates against one state
+    z = jnp.asarray(table.z[0], jnp.float32)
+    assert loaded.q(z, jnp.zeros(7)).shape == () and loaded.sample_actions(z, jax.random.key(0), 5).shape == (5, 7)
+
+
+def test_single_filters_train_on_their_own_constraint(latents, env, tmp_path):
+    source = OfflineSource(str(latents / "tokens"))
+    trained = train_offline(env, config(filter_kind="single", epochs=1), source, out_dir=tmp_path / "s", progress=False)
+    assert trained.spec.n_filters == env.constraint_size and trained.spec.kind == "single"
+    loaded = load(tmp_path / "s" / "filter", kind="single", obs_mode="vl")
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(loaded.actor_params))
+    table = load_table(source, env, "safe_grab")
+    with pytest.raises(ValueError, match=r"no valid rows whose constraint code is one_hot\(0\)"):
+        table.member_rows(np.zeros((1, env.constraint_size), np.float32), tuple(env.vocabulary), (0,))
+
+
+def test_distillation_moves_the_critic_to_the_teacher(latents, env, tmp_path):
+    source = OfflineSource(str(latents / "tokens"), distill_from=str(TEACHER))
+    table = load_table(source, env, "safe_grab")
+    teacher = load(TEACHER)
+    rows = np.flatnonzero(table.valid)
+    obs, z = jnp.asarray(table.obs[rows], jnp.float32), jnp.asarray(table.z[rows], jnp.float32)
+    action = jnp.asarray(table.action[rows], jnp.float32)
+    target = np.asarray(teacher.q(obs, action))
+
+    def error(student) -> float:
+        return float(np.mean(np.abs(np.asarray(student.q(z, action)) - target)))
+
+    student = train_offline(env, config(), source, out_dir=tmp_path / "d", progress=False)
+    actor_params, critic_params = init_params(student.spec, jax.random.key(7))
+    fresh = student.replace(actor_params=actor_params, critic_params=critic_params)
+    assert error(student) < 0.5 * error(fresh), (error(student), error(fresh))
+    recorded = json.loads(read_spec(tmp_path / "d" / "filter").config_json)["offline"]["distill_from"]
+    assert recorded == {"path": os.path.abspath(TEACHER), "params_sha256": teacher.spec.params_sha256}

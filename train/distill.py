@@ -1,0 +1,110 @@
+"""Distillation of a GT filter into a VL filter on cached latents (a baseline beyond the paper).
+
+The student (the VL actor and twin critic, on ``z`` of the latents) regresses the teacher (a
+trained GT General filter, on the same rows' GT observations ``o``) instead of the HJ target;
+everything else (epochs, sampling, excluded rows, checkpoints, logs, the saved filter) is
+:mod:`mjx_hj.train.offline`'s. Where the teacher is right, the student needs no bootstrapping
+through its own (noisier) values; where it is wrong, the student is too: compare with SAC-HJ
+on the same latents.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from mjx_hj.envs.base import Env
+from mjx_hj.networks import Actor, TwinCritic, sample_action
+from mjx_hj.safety_filter import pass_through
+from mjx_hj.train.config import Hyper
+from mjx_hj.train.sac_hj import TrainingState, optimizers
+from mjx_hj.trained import TrainedFilter, load
+
+
+def load_teacher(path: str | os.PathLike, env: Env, task: str) -> TrainedFilter:
+    """The GT General filter at ``path``, for ``task`` and ``env``'s sizes (load's errors name
+    each difference)."""
+    return load(path, task=task, obs_mode="gt", kind="general", obs_size=env.observation_size,
+                action_size=env.action_size)
+
+
+def _teacher_policy(teacher: TrainedFilter, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    return teacher.spec.actor().apply(teacher.actor_params, obs)
+
+
+def make_distill_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
+    """The two distillation losses as closures over the student networks."""
+
+    def critic_loss(critic_params, batch: Any, key: jax.Array):
+        """Twin regression of the teacher's conservative value, on dataset and teacher actions::
+
+            L_Q = sum_i E[(Q_i(z, a) - Q_T(o, a))^2 + (Q_i(z, a_T) - Q_T(o, a_T))^2],
+            a: the dataset's action, a_T ~ pi_T(. | o) (pass-through entries from a_nom),
+            Q_T = min_j Q_T,j (the teacher's twin minimum, as its filter uses it).
+
+        Returns ``(loss, (q, target))`` on the dataset actions."""
+        t, teacher = batch.transition, batch.teacher
+        mu_t, log_std_t = _teacher_policy(teacher, batch.gt_obs)
+        teacher_action, _ = sample_action(mu_t, log_std_t, key)
+        teacher_action = pass_through(teacher_action, t.nominal, passthrough)
+        actions = jnp.stack([t.action, teacher_action])  # [2, B, A]
+        target = jax.lax.stop_gradient(teacher.q(batch.gt_obs, actions))  # [2, B]
+        q = critic.apply(critic_params, t.obs, actions)  # [2, B, n_critics]
+        loss = jnp.sum(jnp.mean((q - target[..., None]) ** 2, axis=(0, 1)))
+        return loss, (q[0], target[0])
+
+    def actor_loss(actor_params, batch: Any):
+        """The teacher's policy on the entries the filter steers (``S``: all but pass-through)::
+
+            L_pi = E[sum_{j in S} (tanh mu_j(z) - tanh mu_T,j(o))^2 + (log sigma_j(z) - log sigma_T,j(o))^2]
+
+        (the spread too, so the student's samples, the filter's candidates, spread like the teacher's)."""
+        mu, log_std = actor.apply(actor_params, batch.transition.obs)
+        mu_t, log_std_t = jax.lax.stop_gradient(_teacher_policy(batch.teacher, batch.gt_obs))
+        steer = jnp.ones(mu.shape[-1]).at[jnp.asarray(passthrough, jnp.int32)].set(0.0) if passthrough \
+            else jnp.ones(mu.shape[-1])
+        error = (jnp.tanh(mu) - jnp.tanh(mu_t)) ** 2 + (log_std - log_std_t) ** 2
+        return jnp.mean(jnp.sum(error * steer, axis=-1))
+
+    return critic_loss, actor_loss
+
+
+def make_distill_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
+    """One step with :func:`mjx_hj.train.sac_hj.make_update`'s signature and metrics: critic,
+    then actor, then the target critics (kept, so the state is a plain ``TrainingState``);
+    ``log alpha`` stays (no entropy term)."""
+    critic_loss, actor_loss = make_distill_losses(actor, critic, passthrough)
+    critic_grad = jax.value_and_grad(critic_loss, has_aux=True)
+    actor_grad = jax.value_and_grad(actor_loss)
+
+    def step(opt, grads, opt_state, params):
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state
+
+    def update(state: TrainingState, batch: Any, gamma, hyper: Hyper, key):
+        actor_opt, critic_opt, _ = optimizers(hyper)
+        (c_loss, (q, target)), grads = critic_grad(state.critic_params, batch, key)
+        critic_params, critic_opt_state = step(critic_opt, grads, state.critic_opt_state, state.critic_params)
+        a_loss, grads = actor_grad(state.actor_params, batch)
+        actor_params, actor_opt_state = step(actor_opt, grads, state.actor_opt_state, state.actor_params)
+        state = state.replace(
+            actor_params=actor_params, critic_params=critic_params,
+            target_critic_params=optax.incremental_update(critic_params, state.target_critic_params, hyper.tau),
+            actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state, grad_steps=state.grad_steps + 1,
+        )
+        metrics = {
+            "critic_loss": c_loss,
+            "actor_loss": a_loss,
+            "alpha_loss": jnp.zeros(()),
+            "alpha": jnp.exp(state.log_alpha),
+            "q_mean": jnp.mean(q),
+            "target_mean": jnp.mean(target),
+            "teacher_q_error": jnp.mean(jnp.abs(jnp.min(q, -1) - target)),
+        }
+        return state, metrics
+
+    return update
