@@ -4,6 +4,7 @@
         --ckpt checkpoints/safe_grab/general --out runs/eval/safe_grab_general
     mjx-hj eval --task safe_grab --filter nominal --out runs/eval/safe_grab_nominal
     mjx-hj eval --task safe_grab --filter general --ckpt C --protocol constraint --out DIR
+    mjx-hj eval --task safe_grab --obs vl --checkpoint C --scenes 4 --out DIR   # a VL filter, live views
     mjx-hj report runs/eval/*          # paper Table 1 / Table 5 layout, ours (paper)
     mjx-hj bench filter [--json]       # paper Table 4 rows at batch 1
 
@@ -86,6 +87,7 @@ def run_bench_filter(args: argparse.Namespace) -> int:
         encoder=args.encoder,
         view_task=args.view_task,
         view_size=args.view_size,
+        checkpoint=args.checkpoint,
     )
     result = latency.bench_filter(config)
     print(json.dumps(result, indent=2, allow_nan=False) if args.json else latency.table(result))
@@ -99,7 +101,8 @@ def register(commands: Any, bench: Any) -> None:
     demo.register(commands)
     p = commands.add_parser("eval", help="evaluate nominal / General / Single filters on fixed scenes")
     p.add_argument("--task", required=True, help="safe_grab, safe_wipe, stack_blocks_3, stack_blocks_4, drifting_boat")
-    p.add_argument("--filter", required=True, choices=protocols.FILTER_CHOICES)
+    p.add_argument("--filter", default=None, choices=protocols.FILTER_CHOICES,
+                   help="default: the kind the checkpoint holds (nominal without --ckpt)")
     p.add_argument(
         "--selection",
         nargs="+",
@@ -107,9 +110,11 @@ def register(commands: Any, bench: Any) -> None:
         default=["sampling"],
         help="safe-action selection(s); one results row each (default: sampling)",
     )
-    p.add_argument("--ckpt", default=None, help="a trained filter (mjx_hj.safety_filter.load)")
+    p.add_argument("--ckpt", "--checkpoint", dest="ckpt", default=None, help="a trained filter (mjx_hj.safety_filter.load)")
     p.add_argument(
-        "--obs", choices=OBS_MODES, default=None, help="observation mode of the filter (default: gt; toy for the toy env)"
+        "--obs", choices=OBS_MODES, default=None,
+        help="observation mode of the filter (default: gt; toy for the toy env); vl: the filter's "
+        "encoder on live views (the checkpoint's spec names encoder, pooling and views)",
     )
     p.add_argument("--scenes", type=int, default=EVAL_SCENES, help="fixed scenes (default 50)")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="scene seed (default 7, the paper's)")
@@ -163,4 +168,7 @@ def register(commands: Any, bench: Any) -> None:
                    help="task whose scene the VL encoding sees (default safe_grab)")
     b.add_argument("--view-size", dest="view_size", type=int, default=defaults.view_size,
                    help="pixels of each view for --encoder (default 224)")
+    b.add_argument("--checkpoint", "--ckpt", dest="checkpoint", default=None, metavar="PATH",
+                   help="a trained VL filter: also time its whole step (render its views, encode, pool, "
+                   "filter) at batch 1 from its spec (row vl_step)")
     b.set_defaults(func=run_bench_filter)

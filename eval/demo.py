@@ -6,6 +6,9 @@ scenes (seed 7) through the same library as ``mjx-hj eval`` (:mod:`mjx_hj.eval.p
 the same rows, seeds and configs in ``results.json``, the same run-directory files), prints
 SR / CR / IR beside the paper's figures, and writes an MP4 of one scene, nominal and filtered
 side by side (agent view), with the constraint text and the filter's interventions marked.
+
+``--obs vl`` runs a VL filter instead (default ``checkpoints/safe_grab/vl_general``; none ships
+yet): it observes live views through its own encoder (:mod:`mjx_hj.eval.vl_rollout`).
 """
 
 from __future__ import annotations
@@ -24,11 +27,14 @@ from mjx_hj.envs import make
 from mjx_hj.envs.base import Env
 from mjx_hj.eval import protocols
 from mjx_hj.eval.rollout import EVAL_SEED, EvalResult, NominalPolicy, Policy, rollout
+from mjx_hj.eval.vl_rollout import VLFilteredPolicy
 from mjx_hj.outputs import check_output_dir
 
 TASK = "safe_grab"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = REPO_ROOT / "checkpoints" / TASK / "general"
+SHIPPED_VL = REPO_ROOT / "checkpoints" / TASK / "vl_general"  # where a shipped VL filter would live
+DEMO_OBS = ("gt", "vl")
 DEMO_FILES = protocols.RUN_FILES + ("demo_scene*.mp4",)  # what a demo run writes (and replaces)
 
 
@@ -45,21 +51,38 @@ def _video_scene(nominal: EvalResult, filtered: EvalResult) -> int:
 def run_demo(args: argparse.Namespace) -> int:
     validation.integer("--scenes", args.scenes, 1)
     validation.seed("--seed", args.seed)
+    if args.obs not in DEMO_OBS:
+        raise ValueError(f"--obs {args.obs!r} is not one of {list(DEMO_OBS)}")
     check_output_dir(args.out)
-    ckpt = Path(args.ckpt)
+    ckpt = Path(args.ckpt if args.ckpt is not None else SHIPPED if args.obs == "gt" else SHIPPED_VL)
     if not ckpt.exists():
+        if args.obs == "vl":
+            raise FileNotFoundError(
+                f"no VL filter at {ckpt} (none ships yet): build latents with `mjx-hj latents --task {TASK} "
+                f"--encoder default --out DIR`, train a VL filter on them and pass --checkpoint PATH "
+                f"(or save it to {ckpt})"
+            )
         raise FileNotFoundError(
             f"no filter at {ckpt}: train one with `mjx-hj train --task {TASK} --out DIR` and pass --ckpt DIR/filter"
         )
     trained = safety.load(str(ckpt))  # corrupt checkpoints raise a one-line error (the hub prints it)
     env = make(TASK)
-    protocols.check_checkpoint(trained.spec, TASK, "gt", trained.spec.kind, env, f"--ckpt {str(ckpt)!r}")
-    if args.video:
-        protocols.require_renderer()
+    protocols.check_checkpoint(trained.spec, TASK, args.obs, trained.spec.kind, env, f"--ckpt {str(ckpt)!r}")
+    observer = protocols.vl_observer(env, trained) if args.obs == "vl" else None
+    try:
+        if args.video or (observer is not None and observer.needs_views):
+            protocols.require_renderer()
+        return _demo(args, env, trained, ckpt, observer)
+    finally:
+        if observer is not None:
+            observer.close()
+
+
+def _demo(args: argparse.Namespace, env: Env, trained, ckpt: Path, observer) -> int:
     config = protocols.filter_config(TASK, args.selection)
     specs = [
         protocols.RowSpec("nominal"),
-        protocols.RowSpec(trained.spec.kind, safety.from_trained(trained, config), "gt"),
+        protocols.RowSpec(trained.spec.kind, safety.from_trained(trained, config), args.obs, observer),
     ]
     start = time.perf_counter()
     rows = protocols.evaluate_rows(env, specs, scenes=args.scenes, seed=args.seed, task=TASK, log=print)
@@ -82,13 +105,13 @@ def run_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def write_side_by_side(env: Env, policy: Policy, keys: jax.Array, path: Path) -> Path:
+def write_side_by_side(env: Env, policy: Policy | VLFilteredPolicy, keys: jax.Array, path: Path) -> Path:
     """One scene, nominal (left) and filtered (right), captioned with the constraint."""
     from mjx_hj import constraints
     from mjx_hj.envs import video
 
     nom = rollout(env, NominalPolicy(env), keys, keep_states=True)
-    fil = rollout(env, policy, keys, keep_states=True)
+    fil = protocols.rollout_policy(env, policy, keys, keep_states=True)
     code = np.asarray(nom.states.obs[0, 0, -env.constraint_size :])
     text = constraints.from_multi_hot(code, TASK).text()
     clips = []
@@ -104,7 +127,10 @@ def write_side_by_side(env: Env, policy: Policy, keys: jax.Array, path: Path) ->
 
 def register(commands: argparse._SubParsersAction) -> None:
     p = commands.add_parser("demo", help="the shipped Safe Grab General filter vs the nominal (CPU, minutes)")
-    p.add_argument("--ckpt", default=str(SHIPPED), help="a trained Safe Grab filter (default: the shipped one)")
+    p.add_argument("--ckpt", "--checkpoint", dest="ckpt", default=None,
+                   help="a trained Safe Grab filter (default: the shipped one; --obs vl: checkpoints/safe_grab/vl_general)")
+    p.add_argument("--obs", choices=DEMO_OBS, default="gt",
+                   help="gt: the shipped GT filter; vl: a VL filter on live views (its own encoder)")
     p.add_argument("--scenes", type=int, default=10, help="first N of the 50 fixed scenes (default 10)")
     p.add_argument("--seed", type=int, default=EVAL_SEED, help="scene seed (default 7, the paper's)")
     p.add_argument("--selection", choices=safety.SELECTIONS, default="sampling")

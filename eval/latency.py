@@ -40,6 +40,9 @@ class LatencyConfig:
     encoder: str | None = None
     view_task: str = "safe_grab"
     view_size: int = 224
+    # A trained VL filter: time its whole step (``vl_step``: render its views, encode, pool,
+    # filter) at its spec's encoder, pooling and size; the network rows use its shapes.
+    checkpoint: str | None = None
 
     def __post_init__(self) -> None:
         validation.integer("--steps", self.steps, 1)
@@ -51,6 +54,8 @@ class LatencyConfig:
         validation.integer("--view-size", self.view_size, 8, 4096)
         if self.encoder is not None and not self.encoder.strip():
             raise ValueError("--encoder is empty; give default, gt or hf:<local directory> (or leave it out: GT)")
+        if self.checkpoint is not None and self.encoder is not None:
+            raise ValueError("--checkpoint times the VL filter's own encoder: drop --encoder")
 
 
 def random_trained_filter(
@@ -102,14 +107,55 @@ def encoding_call(config: LatencyConfig) -> tuple[tuple[Any, tuple], tuple[Any, 
     return (encode, (views, robot_state)), (pool.render, (batch,)), int(encoder.token_dim), note
 
 
+def vl_step_call(trained: TrainedFilter, seed: int = 3) -> tuple[tuple[Any, tuple], str, Any]:
+    """(call, note, observer) of one deployed VL filter step at batch 1, as the VL evaluation
+    runs it (:mod:`mjx_hj.eval.vl_rollout`): the observer renders the filter's views of one
+    state and encodes and pools them (host), then the jitted filter acts on ``z``."""
+    from mjx_hj.eval import protocols
+    from mjx_hj.eval.rollout import filtered_output
+
+    spec = trained.spec
+    if spec.obs_mode != "vl":
+        raise ValueError(f"--checkpoint holds a {spec.obs_mode!r} filter: the VL step row needs a VL filter "
+                         "(obs_mode 'vl'); GT filters are timed by the network rows")
+    env = make(spec.task)
+    protocols.check_checkpoint(spec, spec.task, "vl", spec.kind, env, "--checkpoint")
+    observer = protocols.vl_observer(env, trained)
+    if observer.needs_views:
+        protocols.require_renderer()
+    filt = safety.from_trained(trained)
+    batch = jax.tree.map(lambda x: x[None], jax.jit(env.reset)(jax.random.PRNGKey(seed)))
+    act = jax.jit(jax.vmap(lambda f, s, z, k: filtered_output(env, f, s, z, k), in_axes=(None, 0, 0, None)))
+    key = jax.random.PRNGKey(0)
+
+    def step(filt, batch):
+        return act(filt, batch, jnp.asarray(observer(batch)), key).action
+
+    vl = spec.vl
+    note = (f"{vl.encoder_id}: render {len(vl.views)} views {vl.image_size} px + encode + {vl.pooling} pool "
+            f"(host) + nominal and filter (jit), the evaluation's step")
+    return (step, (filt, batch)), note, observer
+
+
 def bench_filter(config: LatencyConfig) -> dict[str, Any]:
     """Latency at batch 1 (mean, std, median over ``config.steps`` synchronised calls) of Table 4's rows."""
     key = jax.random.PRNGKey(0)
     encoding, rendering, note = None, None, "0 for GT: the observation is the state"
+    vl_step, observer, net = None, None, None
+    if config.checkpoint is not None:
+        from mjx_hj.eval.protocols import load_checkpoint
+
+        net = load_checkpoint(config.checkpoint)
+        vl_step, vl_note, observer = vl_step_call(net)
+        note = "inside vl_step (the checkpoint's encoder; --encoder SPEC times an encoder alone)"
+        s = net.spec
+        config = dataclasses.replace(config, obs_size=s.obs_size, action_size=s.action_size, hidden=s.hidden_size,
+                                     depth=s.depth)
     if config.encoder is not None:
         encoding, rendering, width, note = encoding_call(config)
         config = dataclasses.replace(config, obs_size=width)
-    net = random_trained_filter(config.obs_size, config.action_size, config.hidden, config.depth)
+    if net is None:
+        net = random_trained_filter(config.obs_size, config.action_size, config.hidden, config.depth)
     obs = jax.random.normal(jax.random.PRNGKey(1), (config.obs_size,))
     a_nom = jnp.zeros((config.action_size,))
     n_actor = config.candidates // 2
@@ -144,9 +190,16 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
     if rendering is not None:
         rows_spec.insert(1, ("rendering", rendering, f"the two filter views of one state at {config.view_size} px "
                                                       "(the simulator's cameras; not in the paper's row)"))
+    if vl_step is not None:
+        rows_spec.append(("vl_step", vl_step, vl_note))
     rows = []
-    for name, call, note in rows_spec:
-        times = [0.0] if call is None else hardware.time_calls_ms(call[0], call[1], config.steps)
+    try:
+        timed = [(name, [0.0] if call is None else hardware.time_calls_ms(call[0], call[1], config.steps), note)
+                 for name, call, note in rows_spec]
+    finally:
+        if observer is not None:
+            observer.close()
+    for name, times, note in timed:
         paper = PAPER_LATENCY_MS.get(name, {}).get("safe_grab")
         rows.append(
             {
@@ -169,6 +222,7 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
             "depth": config.depth,
             "candidates": config.candidates,
             "encoder": config.encoder,
+            "checkpoint": config.checkpoint,
         },
         "hardware": hardware.hardware_info(),
         "versions": hardware.package_versions(),

@@ -46,6 +46,7 @@ from mjx_hj.eval.rollout import (
     rollout,
     worst_episodes,
 )
+from mjx_hj.eval.vl_rollout import VLFilteredPolicy, evaluate_vl, vl_rollout
 from mjx_hj.outputs import check_output_dir, output_dir
 from mjx_hj.safety_filter import FILTER_KINDS
 from mjx_hj.trained import OBS_MODES, TrainedFilter
@@ -110,7 +111,9 @@ def check_checkpoint(
         )
     if spec.kind != filter_kind:
         raise ValueError(f"{where} holds a {spec.kind!r} filter, not {filter_kind!r} (pass --filter {spec.kind})")
-    if int(spec.obs_size) != env.observation_size:
+    if spec.obs_mode == "vl":
+        check_vl_spec(spec, where)
+    elif int(spec.obs_size) != env.observation_size:
         raise ValueError(
             f"{where} expects observations of size {spec.obs_size}, but {task} gives {env.observation_size}"
         )
@@ -119,6 +122,21 @@ def check_checkpoint(
     if filter_kind == "single" and int(spec.n_filters) != env.constraint_size:
         raise ValueError(
             f"{where} holds {spec.n_filters} Single filters, but {task} has {env.constraint_size} constraints"
+        )
+
+
+def check_vl_spec(spec: Any, where: str = "checkpoint") -> None:
+    """Raise ``ValueError`` when a VL filter's networks cannot read its own recorded ``z``."""
+    vl = spec.vl
+    if vl.pooling != "mean":
+        raise ValueError(
+            f"{where} is a VL filter with {vl.pooling!r} pooling: its networks would read token latents "
+            f"[T, D+1], and the deployable networks take a flat z; only 'mean' pooling is evaluated"
+        )
+    if int(spec.obs_size) != int(vl.token_dim):
+        raise ValueError(
+            f"{where} expects inputs of size {spec.obs_size}, but its encoder {vl.encoder!r} gives "
+            f"mean-pooled z of size {vl.token_dim}"
         )
 
 
@@ -148,6 +166,17 @@ def load_checkpoint(path: str) -> TrainedFilter:
     return load(path)
 
 
+def checkpoint_kind(path: str | None) -> str:
+    """The filter kind the checkpoint at ``path`` holds (``nominal`` for no checkpoint)."""
+    if not path:
+        return "nominal"
+    from mjx_hj.trained import read_spec
+
+    if not Path(path).exists():
+        raise FileNotFoundError(f"--ckpt {path!r} does not exist")
+    return read_spec(path).kind
+
+
 def require_renderer() -> None:
     """Fail now, before the rollouts, when videos are asked for and nothing can render them."""
     from mjx_hj.envs.render import require_renderer as probe_renderer
@@ -160,14 +189,15 @@ class EvalRequest:
     """What one ``mjx-hj eval`` run evaluates and where it writes; validated on construction.
 
     ``filter_kind`` is ``"nominal"`` or a trained kind (:data:`mjx_hj.safety_filter.FILTER_KINDS`, needs
-    ``ckpt``); each selection mode gives one row. ``obs`` ``None`` is the task's default
-    (:func:`default_obs_mode`). ``constraint`` sets one constraint for every scene (``None``:
+    ``ckpt``), ``None``: the kind the checkpoint holds (the nominal without one); each selection mode
+    gives one row. ``obs`` ``None`` is the task's default (:func:`default_obs_mode`); ``"vl"``
+    observes through the filter's encoder (live views, :class:`mjx_hj.vl.observe.VLObserver`). ``constraint`` sets one constraint for every scene (``None``:
     each scene's own). ``videos`` films the N worst episodes of each row, ``video_scenes``
     these scenes instead.
     """
 
     task: str
-    filter_kind: str
+    filter_kind: str | None
     out: str
     selections: tuple[str, ...] = ("sampling",)
     ckpt: str | None = None
@@ -183,6 +213,8 @@ class EvalRequest:
 
     def __post_init__(self) -> None:
         canonical_name(self.task)  # unknown tasks: the registry's error lists the known ones
+        if self.filter_kind is None:
+            object.__setattr__(self, "filter_kind", checkpoint_kind(self.ckpt))
         if self.filter_kind not in FILTER_CHOICES:
             raise ValueError(f"--filter {self.filter_kind!r} is not one of {list(FILTER_CHOICES)}")
         if self.protocol not in PROTOCOLS:
@@ -241,9 +273,35 @@ class ProtocolResult:
     policy: Policy
 
 
-def policy_for(env: Env, safety_filter: safety.SafetyFilter | None) -> Policy:
-    """The nominal alone (``None``) or the nominal passed through ``safety_filter`` on ``env``."""
-    return NominalPolicy(env) if safety_filter is None else FilteredPolicy(env, safety_filter)
+def policy_for(
+    env: Env, safety_filter: safety.SafetyFilter | None, observer: Any = None
+) -> Policy | VLFilteredPolicy:
+    """The nominal alone (``None``) or the nominal passed through ``safety_filter`` on ``env``,
+    reading the GT observation, or ``observer``'s ``z`` (a :class:`mjx_hj.vl.observe.VLObserver`)."""
+    if safety_filter is None:
+        return NominalPolicy(env)
+    if observer is None:
+        return FilteredPolicy(env, safety_filter)
+    return VLFilteredPolicy(env, safety_filter, observer)
+
+
+def evaluate_policy(env: Env, policy: Policy | VLFilteredPolicy, **options: Any) -> EvalResult:
+    """:func:`mjx_hj.eval.rollout.evaluate` of ``policy``: the jitted GT rollout, or the VL loop
+    (:func:`mjx_hj.eval.vl_rollout.evaluate_vl`) for a VL policy; the same scenes and metrics."""
+    if isinstance(policy, VLFilteredPolicy):
+        options.setdefault("filtered", True)
+        return evaluate_vl(env, policy, **options)
+    return evaluate(env, policy, **options)
+
+
+def rollout_policy(
+    env: Env, policy: Policy | VLFilteredPolicy, keys: jax.Array, codes: jax.Array | None = None,
+    keep_states: bool = False,
+) -> Any:
+    """The trajectory of ``policy`` from ``keys`` (GT: jitted; VL: the host-observed loop)."""
+    if isinstance(policy, VLFilteredPolicy):
+        return vl_rollout(env, policy, keys, codes, keep_states=keep_states)
+    return rollout(env, policy, keys, codes, keep_states=keep_states)
 
 
 def evaluate_protocol(
@@ -255,8 +313,12 @@ def evaluate_protocol(
     seed: int = EVAL_SEED,
     codes: jax.Array | None = None,
     batch_size: int | None = None,
+    observer: Any = None,
 ) -> ProtocolResult:
     """Evaluate the nominal (``safety_filter=None``) or a filter under ``protocol``.
+
+    The protocol decides the scenes and metrics; ``observer`` (a VL filter's
+    :class:`~mjx_hj.vl.observe.VLObserver`; ``None``: GT) decides only how the filter observes.
 
     ``"main"``: the env's fixed scenes ``scene_keys(seed, scenes)`` (``codes`` overrides their
     constraints). ``"constraint"``: the constraint-satisfaction probe on ``env`` (an avoid task):
@@ -265,8 +327,8 @@ def evaluate_protocol(
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol {protocol!r} is not one of {list(PROTOCOLS)}")
     if protocol == "main":
-        policy = policy_for(env, safety_filter)
-        result = evaluate(env, policy, seed=seed, scenes=scenes, codes=codes, batch_size=batch_size)
+        policy = policy_for(env, safety_filter, observer)
+        result = evaluate_policy(env, policy, seed=seed, scenes=scenes, codes=codes, batch_size=batch_size)
         return ProtocolResult(result.metrics.as_dict(), result, env, policy)
     if codes is not None:
         raise ValueError("the constraint protocol draws its own one-object constraints; give no codes")
@@ -275,14 +337,17 @@ def evaluate_protocol(
     probes = {a: probe.TouchProbe(env, a) for a in probe.APPROACHES}  # raises for non-avoid tasks
     filtered = safety_filter is not None
     results = {
-        a: evaluate(e, policy_for(e, safety_filter), seed=seed, scenes=scenes, batch_size=batch_size, filtered=filtered)
+        a: evaluate_policy(
+            e, policy_for(e, safety_filter, observer), seed=seed, scenes=scenes, batch_size=batch_size,
+            filtered=filtered,
+        )
         for a, e in probes.items()
     }
     return ProtocolResult(
         constraint_row(results["obstacle"], results["benign"], filtered),
         results["benign"],
         probes["benign"],
-        policy_for(probes["benign"], safety_filter),
+        policy_for(probes["benign"], safety_filter, observer),
     )
 
 
@@ -325,6 +390,7 @@ class RowSpec:
     filter_kind: str
     safety_filter: safety.SafetyFilter | None = None
     obs: str | None = None  # the filter's observation mode (None for the nominal)
+    observer: Any = None  # obs "vl": the filter's VLObserver (mjx_hj.vl.observe)
 
     @property
     def selection(self) -> str | None:
@@ -379,7 +445,8 @@ def evaluate_rows(
     for spec in specs:
         start = time.perf_counter()
         evaluation = evaluate_protocol(
-            env, spec.safety_filter, protocol, scenes=scenes, seed=seed, codes=codes, batch_size=batch_size
+            env, spec.safety_filter, protocol, scenes=scenes, seed=seed, codes=codes, batch_size=batch_size,
+            observer=spec.observer,
         )
         seconds = time.perf_counter() - start
         row = {"filter": spec.filter_kind, "selection": spec.selection, "obs": spec.obs, **evaluation.metrics}
@@ -510,7 +577,7 @@ def write_videos(
     from mjx_hj.envs import video
 
     chosen = jnp.asarray(list(indices))
-    traj = rollout(env, policy, keys[chosen], None if codes is None else codes[chosen], keep_states=True)
+    traj = rollout_policy(env, policy, keys[chosen], None if codes is None else codes[chosen], keep_states=True)
     valid = np.asarray(traj.valid)
     written = []
     for j, scene in enumerate(indices):
@@ -589,29 +656,44 @@ def run_eval(request: EvalRequest, log: Log = _silent) -> Results:
         from mjx_hj.envs import probe
 
         probe.TouchProbe(env, probe.APPROACHES[0])  # non-avoid tasks fail here, before any rollout
-    if request.films and env.mj_model is not None:
-        require_renderer()
-    if trained is None:
-        specs = [RowSpec("nominal")]
-    else:
-        specs = [
-            RowSpec(
-                request.filter_kind,
-                safety.from_trained(trained, filter_config(request.task, s, request.overrides)),
-                request.obs_mode,
-            )
-            for s in request.selections
-        ]
-    rows = evaluate_rows(
-        env, specs, request.protocol, scenes=request.scenes, seed=request.seed, codes=codes,
-        batch_size=request.batch_size, task=request.task, log=log,
-    )
-    results = assemble_results(
-        request.task, env, rows, seed=request.seed, scenes=request.scenes, trained=trained, ckpt=request.ckpt,
-        constraint=request.constraint, codes=codes,
-    )
-    write_run(request.out, results, videos=request.videos, video_scenes=request.video_scenes, log=log)
+    # VL: the filter's own encoder (a missing or different one fails here, before any rollout)
+    observer = vl_observer(env, trained) if trained is not None and request.obs_mode == "vl" else None
+    try:
+        if (request.films and env.mj_model is not None) or (observer is not None and observer.needs_views):
+            require_renderer()
+        if trained is None:
+            specs = [RowSpec("nominal")]
+        else:
+            specs = [
+                RowSpec(
+                    request.filter_kind,
+                    safety.from_trained(trained, filter_config(request.task, s, request.overrides)),
+                    request.obs_mode,
+                    observer,
+                )
+                for s in request.selections
+            ]
+        rows = evaluate_rows(
+            env, specs, request.protocol, scenes=request.scenes, seed=request.seed, codes=codes,
+            batch_size=request.batch_size, task=request.task, log=log,
+        )
+        results = assemble_results(
+            request.task, env, rows, seed=request.seed, scenes=request.scenes, trained=trained, ckpt=request.ckpt,
+            constraint=request.constraint, codes=codes,
+        )
+        write_run(request.out, results, videos=request.videos, video_scenes=request.video_scenes, log=log)
+    finally:
+        if observer is not None:
+            observer.close()
     return results
+
+
+def vl_observer(env: Env, trained: TrainedFilter, workers: int | None = 0) -> Any:
+    """The :class:`~mjx_hj.vl.observe.VLObserver` a VL filter was trained for (its encoder,
+    pooling and views; a missing or different encoder is a ValueError naming both)."""
+    from mjx_hj.vl.observe import VLObserver
+
+    return VLObserver.for_filter(env, trained, workers=workers)
 
 
 def nonfinite_warnings(results: Results) -> list[str]:

@@ -80,9 +80,15 @@ class FilteredPolicy:
     safety_filter: SafetyFilter
 
     def __call__(self, state: State, key: jax.Array) -> FilterOutput:
-        a_nom = self.env.nominal_action(state)
-        may_act = state.info.get("filter_may_act", jnp.ones(()))
-        return self.safety_filter(state.obs, a_nom, key, may_act)
+        return filtered_output(self.env, self.safety_filter, state, state.obs, key)
+
+
+def filtered_output(env: Env, safety_filter: SafetyFilter, state: State, obs: jax.Array, key: jax.Array) -> FilterOutput:
+    """The nominal of one ``state`` through ``safety_filter`` reading ``obs`` (GT: ``state.obs``;
+    VL: the encoded views ``z``), gated by ``filter_may_act``."""
+    a_nom = env.nominal_action(state)
+    may_act = state.info.get("filter_may_act", jnp.ones(()))
+    return safety_filter(obs, a_nom, key, may_act)
 
 
 @struct.dataclass
@@ -101,40 +107,41 @@ class Trajectory:
     states: Any = None  # State [E, T, ...] when rolled out with keep_states=True
 
 
-def _episode(
-    env: Env,
-    policy: Policy,
-    key: jax.Array,
-    code: jax.Array | None,
-    steps: int,
-    keep_states: bool,
-) -> Trajectory:
-    state0 = env.reset(key) if code is None else env.reset_with_constraint(key, code)
-    filter_key = jax.random.fold_in(key, _FILTER_STREAM)
+def reset_scene(env: Env, key: jax.Array, code: jax.Array | None) -> State:
+    """Scene ``key`` (under constraint ``code``, if given)."""
+    return env.reset(key) if code is None else env.reset_with_constraint(key, code)
 
-    def body(carry, t):
-        state, alive = carry
-        out = policy(state, jax.random.fold_in(filter_key, t))
-        stepped = env.step(state, out.action)
-        state_next = jax.tree_util.tree_map(
-            lambda new, old: jnp.where(alive, new, old), stepped, state
-        )
-        record = dict(
-            valid=alive,
-            h=stepped.h,
-            intervened=jnp.asarray(out.intervened, bool) & alive,
-            q_nominal=jnp.asarray(out.q_nominal, jnp.float32),
-            acting_filter=jnp.where(alive, out.acting_filter, NO_FILTER).astype(jnp.int32),
-            nonfinite_q=jnp.asarray(out.nonfinite_q, bool) & alive,
-            fallback=jnp.asarray(out.fallback, bool) & alive,
-            info={k: jnp.asarray(v, jnp.float32) for k, v in stepped.info.items()},
-        )
-        if keep_states:
-            record["state"] = stepped
-        alive_next = alive & (stepped.done < 0.5)
-        return (state_next, alive_next), record
 
-    _, rec = jax.lax.scan(body, (state0, jnp.asarray(True)), jnp.arange(steps))
+def filter_step_key(scene_key: jax.Array, t: jax.Array) -> jax.Array:
+    """The filter's noise at step ``t`` of a scene: ``fold_in(fold_in(scene_key, 1), t)``."""
+    return jax.random.fold_in(jax.random.fold_in(scene_key, _FILTER_STREAM), t)
+
+
+def advance(
+    env: Env, state: State, alive: jax.Array, out: FilterOutput, keep_states: bool
+) -> tuple[State, jax.Array, dict[str, Any]]:
+    """One control step of one episode with the policy's output ``out``: the next state
+    (frozen once the episode is over), whether it is still alive, and the step's record."""
+    stepped = env.step(state, out.action)
+    state_next = jax.tree_util.tree_map(lambda new, old: jnp.where(alive, new, old), stepped, state)
+    record = dict(
+        valid=alive,
+        h=stepped.h,
+        intervened=jnp.asarray(out.intervened, bool) & alive,
+        q_nominal=jnp.asarray(out.q_nominal, jnp.float32),
+        acting_filter=jnp.where(alive, out.acting_filter, NO_FILTER).astype(jnp.int32),
+        nonfinite_q=jnp.asarray(out.nonfinite_q, bool) & alive,
+        fallback=jnp.asarray(out.fallback, bool) & alive,
+        info={k: jnp.asarray(v, jnp.float32) for k, v in stepped.info.items()},
+    )
+    if keep_states:
+        record["state"] = stepped
+    alive_next = alive & (stepped.done < 0.5)
+    return state_next, alive_next, record
+
+
+def trajectory(rec: dict[str, Any], initial_h: jax.Array) -> Trajectory:
+    """The :class:`Trajectory` of stacked step records (:func:`advance`)."""
     return Trajectory(
         valid=rec["valid"],
         h=rec["h"],
@@ -144,9 +151,29 @@ def _episode(
         nonfinite_q=rec["nonfinite_q"],
         fallback=rec["fallback"],
         info=rec["info"],
-        initial_h=state0.h,
+        initial_h=initial_h,
         states=rec.get("state"),
     )
+
+
+def _episode(
+    env: Env,
+    policy: Policy,
+    key: jax.Array,
+    code: jax.Array | None,
+    steps: int,
+    keep_states: bool,
+) -> Trajectory:
+    state0 = reset_scene(env, key, code)
+
+    def body(carry, t):
+        state, alive = carry
+        out = policy(state, filter_step_key(key, t))
+        state_next, alive_next, record = advance(env, state, alive, out, keep_states)
+        return (state_next, alive_next), record
+
+    _, rec = jax.lax.scan(body, (state0, jnp.asarray(True)), jnp.arange(steps))
+    return trajectory(rec, state0.h)
 
 
 def _rollout(env, policy, keys, codes, steps, keep_states):
@@ -249,6 +276,24 @@ def evaluate(
     constraints; ``batch_size`` bounds how many scenes run at once (default: all).
     ``filtered`` defaults to "the policy is not the nominal" (the nominal's IR is ``None``).
     """
+    if filtered is None:
+        filtered = not isinstance(policy, NominalPolicy)
+    return evaluate_batches(
+        make_rollout(env, policy), seed=seed, scenes=scenes, codes=codes, filtered=filtered, batch_size=batch_size
+    )
+
+
+def evaluate_batches(
+    run: Callable[[jax.Array, jax.Array | None], Trajectory],
+    *,
+    seed: int,
+    scenes: int,
+    codes: jax.Array | Sequence[Sequence[float]] | None,
+    filtered: bool,
+    batch_size: int | None,
+) -> EvalResult:
+    """:func:`evaluate` with any rollout ``run(keys, codes) -> Trajectory`` (the jitted GT
+    rollout, or the VL loop of :mod:`mjx_hj.eval.vl_rollout`): scenes, batches and metrics."""
     keys = scene_keys(seed, scenes)
     if codes is not None:
         codes = jnp.asarray(codes, jnp.float32)
@@ -256,7 +301,6 @@ def evaluate(
             codes = jnp.broadcast_to(codes, (scenes,) + codes.shape)
         if codes.shape[0] != scenes:
             raise ValueError(f"codes has {codes.shape[0]} rows for {scenes} scenes")
-    run = make_rollout(env, policy)
     chunk = scenes if batch_size is None else max(1, int(batch_size))
     parts = []
     for start in range(0, scenes, chunk):
@@ -269,8 +313,6 @@ def evaluate(
     )
     records = episode_records(traj)
     summaries = [summarize_episode(r) for r in records]
-    if filtered is None:
-        filtered = not isinstance(policy, NominalPolicy)
     return EvalResult(
         metrics=metrics_from_summaries(summaries, filtered),
         summaries=summaries,

@@ -487,7 +487,7 @@ def build_latents(
     from mjx_hj import envs as registry
     from mjx_hj.envs import render
     from mjx_hj.envs.views import ViewPool
-    from mjx_hj.vl.pooling import mean_pool
+    from mjx_hj.vl.observe import VLObserver
 
     start = time.perf_counter()
     out = Path(out_dir)
@@ -506,7 +506,10 @@ def build_latents(
         num_views = len(cameras)
         flags = len(behaviour.flag_names)
         layout = _layout(config, env, encoder, num_views, flags)
-        texts_of = ConstraintTexts(env, config.task)
+        # The deployed filter's observer: the same encode + pool step as at deployment.
+        observer = VLObserver(env, encoder, "mean" if config.pooling == "mean" else "attention",
+                              config.image_size, config.multisamples, cameras, workers=0,
+                              task=config.task, spec=config.encoder)
         recorded = {s["index"]: s for s in (existing or {}).get("shards", [])}
         size = (config.image_size, config.image_size)
         meta = {
@@ -566,8 +569,7 @@ def build_latents(
                     meta["shards"].append(entry)
                     shards.append(ShardReport(index, config.shard_size, 0, 0, 0, 0, skipped=True))
                     continue
-                report = _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index,
-                                      final, mean_pool, progress)
+                report = _build_shard(config, observer, behaviour, pool, layout, index, final, progress)
                 shards.append(report)
                 meta["shards"].append({"index": index, "name": final.name, "rows": report.rows,
                                        "sha256": report.sha256, "seconds": {
@@ -593,8 +595,7 @@ def _finish_meta(meta: dict[str, Any], out: Path) -> None:
     _write_json_atomic(out / METADATA, meta)
 
 
-def _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index, final,
-                 mean_pool, progress) -> ShardReport:
+def _build_shard(config, observer, behaviour, pool, layout, index, final, progress) -> ShardReport:
     physics_s = render_s = encode_s = write_s = 0.0
     writer = _ShardWriter(final, config.shard_size, layout)
     seg_rows = config.segment_size
@@ -619,12 +620,10 @@ def _build_shard(config, env, encoder, behaviour, pool, texts_of, layout, index,
             views = pool.render(state)
             render_s += time.perf_counter() - t0
             t0 = time.perf_counter()
-            obs = flat["obs"][first:last]
-            latents = encoder.encode(views, texts_of(obs), encoder_input(encoder, env, obs))
-            if config.pooling == "mean":
-                latent = np.asarray(mean_pool(latents.tokens, latents.mask))
-            else:
-                latent = latents.tokens
+            latents = observer.encode(views, flat["obs"][first:last])
+            # mean: the filter input itself; tokens: stored with their mask (attention pooling's
+            # filter input, observer.filter_input, is rebuilt from them when training)
+            latent = observer.filter_input(latents) if config.pooling == "mean" else latents.tokens
             encode_s += time.perf_counter() - t0
             t0 = time.perf_counter()
             writer.put("latent", base + first, latent.astype(np.float16))
