@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# One GPU call for a VL filter of TASK: latents (default encoder, 64 px: its input size),
+# SAC-HJ training on them, then the main, constraint and OOD evaluations on 50 fixed scenes.
+# Usage (on the device machine, after `source scripts/gpu_env.sh`):
+#   bash scripts/gpu_vl_pipeline.sh TASK TRANSITIONS EPOCHS OUTDIR [SUITE]
+set -uo pipefail
+task=$1; transitions=$2; epochs=$3; out=$4; suite=${5:-}
+mjxhj() { python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys.argv[1:]))" "$@"; }
+mkdir -p "$out"
+t0=$(date +%s)
+mjxhj latents --task "$task" --encoder default --pooling mean --transitions "$transitions" --num-envs 512 \
+  --steps 64 --shard-size 32768 --size 64 --workers 16 --out "/tmp/lat_$task" 2>&1 | tail -4 | tee "$out/latents.log"
+t1=$(date +%s)
+mjxhj train --task "$task" --obs vl --latents "/tmp/lat_$task" --filter general --out "$out/train" \
+  --epochs "$epochs" --grad-steps 1000 --batch-size 1024 --hidden-size 256 --depth 3 --storage-dtype float16 --quiet 2>&1 | tail -8 | tee "$out/train.log"
+t2=$(date +%s)
+mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --scenes 50 --out "$out/eval_main" 2>&1 | tail -12
+if [ "$task" = safe_grab ] || [ "$task" = safe_wipe ]; then
+  mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --protocol constraint --scenes 50 --out "$out/eval_constraint" 2>&1 | tail -6
+fi
+if [ -n "$suite" ]; then
+  mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --suite "$suite" --scenes 50 --out "$out/eval_$suite" 2>&1 | tail -6
+fi
+t3=$(date +%s)
+echo "wall: latents $((t1-t0)) s, train $((t2-t1)) s, eval $((t3-t2)) s, total $((t3-t0)) s" | tee "$out/wall.txt"
