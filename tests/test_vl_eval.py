@@ -161,8 +161,10 @@ def test_vl_loop_on_the_gt_encoder_equals_the_gt_rollout(env, shipped):
 def test_observer_equals_the_latent_build_on_the_same_states(tmp_path):
     from mjx_hj.vl import latents
 
-    config = latents.LatentBuildConfig(task="safe_grab", encoder="default", transitions=8, shard_size=8,
-                                       num_envs=2, steps=4, image_size=64, recovery="none", encode_batch=8)
+    # The behaviour of tests/test_latents.py's builds (4 envs x 4 steps, shipped recoveries):
+    # one compile serves both files in a test session.
+    config = latents.LatentBuildConfig(task="safe_grab", encoder="default", transitions=16, shard_size=16,
+                                       num_envs=4, steps=4, image_size=64, encode_batch=8)
     build_env = make("safe_grab")
     latents.build_latents(config, tmp_path / "latents", workers=0)
     stored = latents.open_latents(tmp_path / "latents").shard(0)
@@ -175,7 +177,7 @@ def test_observer_equals_the_latent_build_on_the_same_states(tmp_path):
     with VLObserver(build_env, "default", "mean", image_size=64, multisamples=config.multisamples) as observer:
         z = observer(states)
         assert observer.vl_spec().encoder_id == "mjx-hj-default-v1" and observer.vl_spec().token_dim == 128
-    assert z.shape == (8, 128) and z.dtype == np.float32 and np.isfinite(z).all()
+    assert z.shape == (16, 128) and z.dtype == np.float32 and np.isfinite(z).all()
     np.testing.assert_array_equal(z.astype(np.float16), stored["latent"])
     assert not np.allclose(z[0], z[-1])  # different states, different observations
 
