@@ -111,9 +111,7 @@ def check_checkpoint(
         )
     if spec.kind != filter_kind:
         raise ValueError(f"{where} holds a {spec.kind!r} filter, not {filter_kind!r} (pass --filter {spec.kind})")
-    if spec.obs_mode == "vl":
-        check_vl_spec(spec, where)
-    elif int(spec.obs_size) != env.observation_size:
+    if spec.obs_mode != "vl" and int(spec.obs_size) != env.observation_size:  # a VL z is the encoder's
         raise ValueError(
             f"{where} expects observations of size {spec.obs_size}, but {task} gives {env.observation_size}"
         )
@@ -122,21 +120,6 @@ def check_checkpoint(
     if filter_kind == "single" and int(spec.n_filters) != env.constraint_size:
         raise ValueError(
             f"{where} holds {spec.n_filters} Single filters, but {task} has {env.constraint_size} constraints"
-        )
-
-
-def check_vl_spec(spec: Any, where: str = "checkpoint") -> None:
-    """Raise ``ValueError`` when a VL filter's networks cannot read its own recorded ``z``."""
-    vl = spec.vl
-    if vl.pooling != "mean":
-        raise ValueError(
-            f"{where} is a VL filter with {vl.pooling!r} pooling: its networks would read token latents "
-            f"[T, D+1], and the deployable networks take a flat z; only 'mean' pooling is evaluated"
-        )
-    if int(spec.obs_size) != int(vl.token_dim):
-        raise ValueError(
-            f"{where} expects inputs of size {spec.obs_size}, but its encoder {vl.encoder!r} gives "
-            f"mean-pooled z of size {vl.token_dim}"
         )
 
 

@@ -88,7 +88,7 @@ def test_gt_checkpoint_with_obs_vl_and_vl_with_obs_gt_are_clear_errors(tmp_path,
     (dict(encoder_weights_hash="0" * 64), "encoder_weights_hash: filter '0000"),
     (dict(encoder_id="siglip-x"), "encoder_id: filter 'siglip-x', given 'gt'"),
     (dict(encoder="hf:/no/such/encoder", encoder_id="siglip-x"), "encoder 'hf:/no/such/encoder' (siglip-x) is not available"),
-    (dict(pooling="attention"), "'attention' pooling"),
+    (dict(pooling="attention"), "parameters do not match spec.json"),  # the spec implies pooling layers
 ])
 def test_encoder_mismatch_or_missing_is_a_clear_error(tmp_path, capsys, shipped, changes, message):
     path = tmp_path / "vl_filter"
