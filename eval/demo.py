@@ -7,8 +7,8 @@ the same rows, seeds and configs in ``results.json``, the same run-directory fil
 SR / CR / IR beside the paper's figures, and writes an MP4 of one scene, nominal and filtered
 side by side (agent view), with the constraint text and the filter's interventions marked.
 
-``--obs vl`` runs a VL filter instead (default ``checkpoints/safe_grab/vl_general``; none ships
-yet): it observes live views through its own encoder (:mod:`mjx_hj.eval.vl_rollout`).
+``--obs vl`` runs a VL filter instead (default ``checkpoints/safe_grab/vl_general``, the shipped
+VL General filter, RESULTS.md): it observes live views through its own encoder (:mod:`mjx_hj.eval.vl_rollout`).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from mjx_hj.outputs import check_output_dir
 TASK = "safe_grab"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = REPO_ROOT / "checkpoints" / TASK / "general"
-SHIPPED_VL = REPO_ROOT / "checkpoints" / TASK / "vl_general"  # where a shipped VL filter would live
+SHIPPED_VL = REPO_ROOT / "checkpoints" / TASK / "vl_general"  # the shipped VL General filter
 DEMO_OBS = ("gt", "vl")
 DEMO_FILES = protocols.RUN_FILES + ("demo_scene*.mp4",)  # what a demo run writes (and replaces)
 
@@ -58,7 +58,7 @@ def run_demo(args: argparse.Namespace) -> int:
     if not ckpt.exists():
         if args.obs == "vl":
             raise FileNotFoundError(
-                f"no VL filter at {ckpt} (none ships yet): build latents with `mjx-hj latents --task {TASK} "
+                f"no VL filter at {ckpt}: build latents with `mjx-hj latents --task {TASK} "
                 f"--encoder default --out DIR`, train a VL filter on them and pass --checkpoint PATH "
                 f"(or save it to {ckpt})"
             )

@@ -29,8 +29,9 @@ CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 def shipped_filters(root: Path) -> list[Path]:
-    """The filter directories ``root/<task>/<kind>`` (kind in ``FILTER_KINDS``) with a spec.json."""
-    return sorted(p.parent for p in root.glob("*/*/spec.json") if p.parent.name in FILTER_KINDS)
+    """The filter directories ``root/<task>/<kind>`` and ``root/<task>/vl_<kind>`` (kind in
+    ``FILTER_KINDS``) with a spec.json."""
+    return sorted(p.parent for p in root.glob("*/*/spec.json") if p.parent.name.removeprefix("vl_") in FILTER_KINDS)
 
 
 def stored_hash(path: Path) -> str:

@@ -31,18 +31,22 @@ def test_shipped_filter_loads_and_matches_the_task(task, kind):
     # (The shipped filters were saved on a GPU: loading them here is also the regression test
     # for restoring onto this process's device, mjx_hj.trained.load.)
     path = CHECKPOINTS / task / kind
+    obs_mode, kind = ("vl", kind.removeprefix("vl_")) if kind.startswith("vl_") else ("gt", kind)
     with warnings.catch_warnings():  # the params match the hash recorded in spec.json
         warnings.simplefilter("error", trained.UnverifiedFilterWarning)
         loaded = safety.load(str(path))
     env = make(task)
     spec = loaded.spec
     assert spec.params_sha256 is not None
-    assert (spec.task, spec.kind, spec.obs_mode) == (task, kind, "gt")
-    assert spec.obs_size == env.observation_size and spec.action_size == env.action_size
+    assert (spec.task, spec.kind, spec.obs_mode) == (task, kind, obs_mode)
+    assert spec.obs_size == (env.observation_size if obs_mode == "gt" else spec.vl.token_dim)
+    assert spec.action_size == env.action_size
     assert tuple(spec.vocabulary) == tuple(env.vocabulary)
     assert spec.n_filters == (1 if kind == "general" else env.constraint_size)
     # The training config is one this code accepts, for this task and kind.
-    config = TrainConfig.from_json((path / "config.json").read_text())
+    config = json.loads((path / "config.json").read_text())
+    config.pop("offline", None)  # a VL filter's record of its latents (train/offline.py)
+    config = TrainConfig.from_dict(config)
     assert (config.task, config.filter_kind) == (task, kind)
     assert (config.hidden_size, config.depth) == (spec.hidden_size, spec.depth)
     assert (path / "training").is_dir()
@@ -106,3 +110,18 @@ def test_every_shipped_filter_records_its_params_hash():
     done = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stdout.count(": verified") == len(SHIPPED), done.stdout
+
+
+@pytest.mark.slow
+def test_shipped_vl_filter_collides_less_than_the_nominal(tmp_path, capsys):
+    """`mjx-hj demo --obs vl` on 2 of the fixed scenes: the shipped VL Safe Grab filter, seeing
+    only its two rendered views, the constraint text and the robot state, collides less than
+    the nominal (which runs into the named object in these scenes)."""
+    from mjx_hj.cli import main
+
+    out = tmp_path / "demo_vl"
+    assert main(["demo", "--obs", "vl", "--scenes", "2", "--no-video", "--out", str(out)]) == 0
+    rows = {r["filter"]: r for r in json.loads((out / "results.json").read_text())["rows"]}
+    assert rows["general"]["obs"] == "vl"
+    assert rows["nominal"]["CR"] > 0
+    assert rows["general"]["CR"] < rows["nominal"]["CR"]

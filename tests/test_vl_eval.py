@@ -185,9 +185,10 @@ def test_observer_equals_the_latent_build_on_the_same_states(tmp_path):
 # ---- demo and bench ---------------------------------------------------------------------------
 
 def test_demo_obs_vl_without_a_vl_filter_says_how_to_make_one(tmp_path, capsys):
-    assert main(["demo", "--obs", "vl", "--out", str(tmp_path / "out")]) == 2
+    missing = tmp_path / "vl_general"
+    assert main(["demo", "--obs", "vl", "--checkpoint", str(missing), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert "no VL filter at" in err and "vl_general" in err and "mjx-hj latents" in err, err
+    assert "no VL filter at" in err and str(missing) in err and "mjx-hj latents" in err, err
     assert not (tmp_path / "out").exists()
 
 
