@@ -11,6 +11,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
 
 import mjx_hj  # noqa: F401  (sets XLA flags before jax)
 import numpy as np
@@ -93,16 +96,28 @@ def test_metadata_complete(built):
     assert per["pooled"] == per["rest"] + 2 * 57 and per["this"] == per["pooled"]
 
 
-def test_interrupted_build_resumes_to_the_same_files(built, tmp_path):
+# A build process that dies abruptly (SIGKILL: no exception handlers, no clean-up) in the middle
+# of its second shard. It compiles the same behaviour as the `built` fixture, so in a test
+# session it loads the compiled program from the session's XLA cache (tests/conftest.py).
+KILLED_BUILD = """
+import os, signal, sys
+import mjx_hj
+from mjx_hj.vl.latents import LatentBuildConfig, build_latents
+
+def die(event, info):
+    if event == "chunk" and info["shard"] == 1:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+build_latents(LatentBuildConfig(**{small!r}), sys.argv[1], workers=0, progress=die)
+"""
+
+
+def test_killed_build_resumes_to_the_same_files(built, tmp_path):
     whole, _ = built
     out = tmp_path / "resumed"
-
-    def interrupt_in_second_shard(event, info):
-        if event == "chunk" and info["shard"] == 1:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        build_latents(LatentBuildConfig(**SMALL), out, workers=0, progress=interrupt_in_second_shard)
+    done = subprocess.run([sys.executable, "-c", KILLED_BUILD.format(small=SMALL), str(out)],
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == -signal.SIGKILL, done.stderr[-2000:]
     assert (out / shard_name(0)).is_dir() and (out / (shard_name(1) + ".tmp")).is_dir()
     assert not (out / shard_name(1)).exists()
     first = os.stat(out / shard_name(0) / "obs.npy")
