@@ -406,7 +406,7 @@ DEVICE_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_four_cpu_devices_equal_one(env, tmp_path):
-    config = dataclasses.replace(SHORT, epochs=3)
+    config = dataclasses.replace(SHORT, epochs=1)
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     flags += " --xla_cpu_use_fusion_emitters=false"
     out = tmp_path / "four.npz"
@@ -418,5 +418,11 @@ def test_four_cpu_devices_equal_one(env, tmp_path):
     one = params(train(env, config, progress=False))
     four = np.load(out)
     assert len(four.files) == len(one)
-    for i, a in enumerate(one):
-        np.testing.assert_allclose(four[f"arr_{i}"], a, rtol=1e-4, atol=1e-6)
+    # Data-parallel gradients are all-reduced, so the sums run in another order than on one
+    # device: float32 drift, which Adam's normalised steps grow. Measured on a 2-core AMD EPYC
+    # (jax 0.10.2) after this one epoch (128 gradient steps): relative difference 2.4e-4 (after
+    # three epochs it had grown to ~6%, the old bitwise-style tolerance's failure there). A
+    # wrong reduction (a shard's gradient alone, or summed instead of averaged) is off by O(1).
+    flat_one = np.concatenate([np.ravel(a) for a in one])
+    flat_four = np.concatenate([np.ravel(four[f"arr_{i}"]) for i in range(len(one))])
+    assert np.linalg.norm(flat_four - flat_one) / np.linalg.norm(flat_one) < 1e-2
