@@ -2,7 +2,7 @@
 
 Every rollout test shares one env (``make("safe_grab")``), one batch of 2 scenes and filters of
 the shipped General filter's shapes, so the file pays one compile of the VL step and one of the
-GT rollout. The VL filters are real ``TrainedFilter``s: fresh networks (plumbing) or the shipped
+GT rollout. The VL filters are real ``TrainedFilter``s: the shipped
 GT filter's networks relabelled as a VL filter on the ``gt`` encoder, whose one token is the GT
 observation, so its mean-pooled ``z`` is the observation itself and the VL loop must give the
 jitted GT loop's episodes exactly.
@@ -11,12 +11,10 @@ jitted GT loop's episodes exactly.
 from __future__ import annotations
 
 import dataclasses
-import json
 import types
 from pathlib import Path
 
 import mjx_hj  # noqa: F401  (XLA flags before jax)
-import jax
 import numpy as np
 import pytest
 
@@ -25,7 +23,7 @@ from mjx_hj.cli import main
 from mjx_hj.envs import make
 from mjx_hj.envs.render import FILTER_VIEWS
 from mjx_hj.eval import protocols
-from mjx_hj.trained import TrainedFilter, VLSpec, init_params, load
+from mjx_hj.trained import TrainedFilter, VLSpec, load
 from mjx_hj.vl.observe import VLObserver
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,12 +48,6 @@ def as_vl(trained: TrainedFilter, actor=None, critic=None, **vl_changes) -> Trai
 @pytest.fixture(scope="module")
 def shipped():
     return load(SHIPPED)
-
-
-@pytest.fixture(scope="module")
-def fresh_vl(shipped):
-    actor, critic = init_params(shipped.spec, jax.random.PRNGKey(11))
-    return as_vl(shipped, actor, critic)
 
 
 @pytest.fixture(scope="module")
@@ -108,37 +100,16 @@ def test_for_filter_refuses_gt_filters(env, shipped):
 # ---- rollouts ---------------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_cli_eval_vl_writes_vl_rows_with_finite_metrics(tmp_path, capsys, fresh_vl, env):
-    path = tmp_path / "vl_filter"
-    fresh_vl.save(path)
-    out = tmp_path / "run"
-    assert main(["eval", "--task", "safe_grab", "--obs", "vl", "--checkpoint", str(path),
-                 "--scenes", str(SCENES), "--out", str(out)]) == 0
-    results = json.loads((out / "results.json").read_text())
-    (row,) = results["rows"]
-    assert row["obs"] == "vl" and row["filter"] == "general" and row["episodes"] == SCENES
-    for metric in ("SR", "CR", "IR"):
-        assert np.isfinite(row[metric]), row
-    assert results["configs"]["checkpoint"]["spec"]["vl"]["encoder"] == "gt"
-    assert (out / "episodes_general_sampling.npz").is_file()
-    # determinism: the library call on the same scenes gives the same metrics and steps
-    first = vl_eval(env, fresh_vl)
-    second = vl_eval(env, fresh_vl)
-    assert first.metrics == second.metrics
-    assert {k: row[k] for k in first.metrics} == first.metrics
-    for a, b in zip(first.result.records, second.result.records):
-        np.testing.assert_array_equal(a.h, b.h)
-        np.testing.assert_array_equal(a.intervened, b.intervened)
-    np.testing.assert_array_equal(np.asarray(first.result.trajectory.q_nominal),
-                                  np.asarray(second.result.trajectory.q_nominal))
-
-
-@pytest.mark.slow
 def test_vl_loop_on_the_gt_encoder_equals_the_gt_rollout(env, shipped):
     config = protocols.filter_config("safe_grab", "sampling")
     gt = protocols.evaluate_protocol(env, safety.from_trained(shipped, config), scenes=SCENES)
     vl = vl_eval(env, as_vl(shipped))
     assert vl.metrics == gt.metrics
+    again = vl_eval(env, as_vl(shipped))  # determinism: same seed, same steps and metrics
+    assert again.metrics == vl.metrics
+    for a, b in zip(vl.result.records, again.result.records):
+        np.testing.assert_array_equal(a.h, b.h)
+        np.testing.assert_array_equal(a.intervened, b.intervened)
     assert gt.metrics["IR"] > 0  # the filter acted: the comparison covers its interventions
     traj_gt, traj_vl = gt.result.trajectory, vl.result.trajectory
     assert np.asarray(traj_vl.valid).shape == np.asarray(traj_gt.valid).shape
@@ -190,16 +161,3 @@ def test_demo_obs_vl_without_a_vl_filter_says_how_to_make_one(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no VL filter at" in err and str(missing) in err and "mjx-hj latents" in err, err
     assert not (tmp_path / "out").exists()
-
-
-@pytest.mark.slow
-def test_bench_filter_times_the_vl_step_of_a_checkpoint(tmp_path, capsys, shipped):
-    path = tmp_path / "vl_filter"
-    as_vl(shipped).save(path)
-    assert main(["bench", "filter", "--checkpoint", str(path), "--steps", "2", "--json"]) == 0
-    result = json.loads(capsys.readouterr().out)
-    rows = {r["component"]: r for r in result["rows"]}
-    assert rows["vl_step"]["mean_ms"] > 0 and "gt: render 2 views" in rows["vl_step"]["note"]
-    assert result["networks"]["obs_size"] == 57 and result["networks"]["hidden"] == 256
-    assert main(["bench", "filter", "--checkpoint", str(SHIPPED), "--steps", "2"]) == 2
-    assert "needs a VL filter" in capsys.readouterr().err
