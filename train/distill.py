@@ -21,7 +21,7 @@ from mjx_hj.envs.base import Env
 from mjx_hj.networks import Actor, TwinCritic, sample_action
 from mjx_hj.safety_filter import pass_through
 from mjx_hj.train.config import Hyper
-from mjx_hj.train.sac_hj import TrainingState, optimizers
+from mjx_hj.train.sac_hj import TrainingState, optimizer_step, optimizers
 from mjx_hj.trained import TrainedFilter, load
 
 
@@ -81,16 +81,12 @@ def make_distill_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int
     critic_grad = jax.value_and_grad(critic_loss, has_aux=True)
     actor_grad = jax.value_and_grad(actor_loss)
 
-    def step(opt, grads, opt_state, params):
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state
-
     def update(state: TrainingState, batch: Any, gamma, hyper: Hyper, key):
         actor_opt, critic_opt, _ = optimizers(hyper)
         (c_loss, (q, target)), grads = critic_grad(state.critic_params, batch, key)
-        critic_params, critic_opt_state = step(critic_opt, grads, state.critic_opt_state, state.critic_params)
+        critic_params, critic_opt_state = optimizer_step(critic_opt, grads, state.critic_opt_state, state.critic_params)
         a_loss, grads = actor_grad(state.actor_params, batch)
-        actor_params, actor_opt_state = step(actor_opt, grads, state.actor_opt_state, state.actor_params)
+        actor_params, actor_opt_state = optimizer_step(actor_opt, grads, state.actor_opt_state, state.actor_params)
         state = state.replace(
             actor_params=actor_params, critic_params=critic_params,
             target_critic_params=optax.incremental_update(critic_params, state.target_critic_params, hyper.tau),

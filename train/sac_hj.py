@@ -87,6 +87,12 @@ def optimizers(hyper: Hyper) -> tuple[optax.GradientTransformation, ...]:
     return make(hyper.actor_lr), make(hyper.critic_lr), make(hyper.alpha_lr)
 
 
+def optimizer_step(opt: optax.GradientTransformation, grads: Any, opt_state: Any, params: Any) -> tuple[Any, Any]:
+    """One optimiser update of ``params``: returns ``(params, opt_state)``."""
+    updates, opt_state = opt.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state
+
+
 def init_training_state(
     actor: Actor, critic: TwinCritic, obs_size: int | tuple[int, ...], hyper: Hyper, key: jax.Array
 ) -> TrainingState:
@@ -152,21 +158,17 @@ def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
     actor_grad = jax.value_and_grad(actor_loss, has_aux=True)
     alpha_grad = jax.value_and_grad(alpha_loss)
 
-    def step(opt, grads, opt_state, params):
-        updates, opt_state = opt.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state
-
     def update(state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
         k_critic, k_actor = jax.random.split(key)
         actor_opt, critic_opt, alpha_opt = optimizers(hyper)
         (c_loss, (q, target)), grads = critic_grad(state.critic_params, state, batch, gamma, hyper, k_critic)
-        critic_params, critic_opt_state = step(critic_opt, grads, state.critic_opt_state, state.critic_params)
+        critic_params, critic_opt_state = optimizer_step(critic_opt, grads, state.critic_opt_state, state.critic_params)
         (a_loss, log_prob), grads = actor_grad(
             state.actor_params, critic_params, state.log_alpha, batch.obs, k_actor, batch.nominal
         )
-        actor_params, actor_opt_state = step(actor_opt, grads, state.actor_opt_state, state.actor_params)
+        actor_params, actor_opt_state = optimizer_step(actor_opt, grads, state.actor_opt_state, state.actor_params)
         al_loss, grads = alpha_grad(state.log_alpha, log_prob, hyper.target_entropy)
-        log_alpha, alpha_opt_state = step(alpha_opt, grads, state.alpha_opt_state, state.log_alpha)
+        log_alpha, alpha_opt_state = optimizer_step(alpha_opt, grads, state.alpha_opt_state, state.log_alpha)
         log_alpha = jnp.maximum(log_alpha, hyper.log_alpha_min)
         target_critic_params = optax.incremental_update(
             critic_params, state.target_critic_params, hyper.tau
