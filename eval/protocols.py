@@ -683,6 +683,9 @@ def run_eval(request: EvalRequest, log: Log = _silent) -> Results:
             env, specs, request.protocol, scenes=request.scenes, seed=request.seed, codes=codes,
             batch_size=request.batch_size, task=request.task, log=log,
         )
+        if request.suite is not None:
+            for r in rows:
+                r.row["suite"] = request.suite  # the report keeps OOD rows out of the main tables
         results = assemble_results(
             request.task, env, rows, seed=request.seed, scenes=request.scenes, trained=trained, ckpt=request.ckpt,
             constraint=request.constraint, codes=codes,

@@ -101,6 +101,53 @@ PAPER_CONSTRAINT = {"safe_grab": {"SR": 0.74, "CR": 0.26}, "safe_wipe": {"SR": 0
 CONSTRAINT_TASKS = ("safe_grab", "safe_wipe")
 
 
+# Paper Table 3 (OOD generalisation, VL General filter, Sampling), keyed by (suite, task);
+# suite names are mjx_hj.envs.ood.SUITES.
+PAPER_OOD: dict[tuple[str, str], dict[str, float]] = {
+    ("unseen_obstacles", "safe_grab"): {"SR": 0.60, "CR": 0.52},
+    ("unseen_obstacles", "safe_wipe"): {"SR": 0.70, "CR": 0.56},
+    ("color_only", "stack_blocks_3"): {"SR": 0.42, "OC": 0.82},
+    ("color_only", "stack_blocks_4"): {"SR": 0.00, "OC": 0.44},
+    ("geom_color", "stack_blocks_3"): {"SR": 0.28, "OC": 0.72},
+    ("geom_wrong_prompt", "stack_blocks_3"): {"SR": 0.22, "OC": 0.64},
+    ("geom_single_color", "stack_blocks_3"): {"SR": 0.32, "OC": 0.62},
+}
+OOD_METRICS = ("SR", "CR", "OC", "IR")
+
+
+def suite_of(row: Mapping[str, Any]) -> str | None:
+    """The OOD suite a row ran on (``None``: the task's own scenes)."""
+    return row.get("suite")
+
+
+def ood_paper_figure(task: str, row: Mapping[str, Any], metric: str) -> float | None:
+    """Paper Table 3's value for an OOD row: only the VL General filter with Sampling has one."""
+    general_vl = row["filter"] == "general" and row.get("obs") == "vl" and row["selection"] == "sampling"
+    return PAPER_OOD.get((suite_of(row), task), {}).get(metric) if general_vl else None
+
+
+def ood_table(runs: Iterable[Mapping[str, Any]]) -> str:
+    """OOD suites (paper Table 3): one line per (suite, task, filter row), ours (paper VL General)."""
+    lines = [
+        "## OOD generalisation (paper Table 3; ours (paper, VL General, Sampling))",
+        "",
+        "| Suite | Task | Method | Filter / Action | " + " | ".join(OOD_METRICS) + " | Episodes |",
+        "|---|---|---|---|" + "---|" * (len(OOD_METRICS) + 1),
+    ]
+    for results in runs:
+        for row in results["rows"]:
+            suite = suite_of(row)
+            if suite is None:
+                continue
+            task = results["task"]
+            method, name = _row_label(row)
+            cells = [_cell(row.get(m), ood_paper_figure(task, row, m)) for m in OOD_METRICS]
+            lines.append(
+                f"| {suite} | {task_title(task)} | {method} | {name} | " + " | ".join(cells) + f" | {row['episodes']} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def constraint_table(index: Mapping[tuple, dict]) -> str:
     """Constraint satisfaction: benign-contact SR and obstacle CR per filter, ours (paper VL)."""
     lines = [
@@ -178,6 +225,7 @@ RESULTS_SCHEMA: dict[str, Any] = {
                     "selection": {"enum": ["sampling", "direct", None]},
                     "obs": {"enum": ["gt", "vl", "toy", None]},
                     "protocol": {"enum": ["main", "constraint"]},  # absent: main
+                    "suite": {"type": ["string", "null"], "minLength": 1},  # an OOD suite; absent: the task's scenes
                     "SR": _FRACTION,
                     "CR": _FRACTION,
                     "OC": _FRACTION,
@@ -349,6 +397,8 @@ def _row_label(row: Mapping[str, Any]) -> tuple[str, str]:
 
 
 def _paper_cell(task: str, row: Mapping[str, Any], metric: str) -> float | None:
+    if suite_of(row) is not None:
+        return ood_paper_figure(task, row, metric)
     if protocol(row) == "constraint":
         general_sampling = row["filter"] == "general" and row["selection"] == "sampling"
         return PAPER_CONSTRAINT.get(task, {}).get(metric) if general_sampling else None
@@ -368,6 +418,8 @@ def run_table(results: Mapping[str, Any]) -> str:
         method, name = _row_label(row)
         if protocol(row) != "main":
             name += f" ({protocol(row)} probe)"
+        if suite_of(row) is not None:
+            name += f" (OOD suite {suite_of(row)})"
         cells = [_cell(row[m], _paper_cell(task, row, m)) for m in METRICS]
         lines.append(
             f"| {method} | {name} | "
@@ -385,8 +437,8 @@ def _index(runs: Iterable[Mapping[str, Any]], which: str = "main") -> dict[tuple
     table: dict[tuple, dict] = {}
     for results in runs:
         for row in results["rows"]:
-            if protocol(row) != which:
-                continue
+            if protocol(row) != which or suite_of(row) is not None:
+                continue  # OOD-suite rows have a table of their own
             obs = None if row["filter"] == "nominal" else row.get("obs")
             sel = None if row["filter"] == "nominal" else row["selection"]
             table[(results["task"], obs, row["filter"], sel)] = row
@@ -454,6 +506,8 @@ def merged_report(runs: Sequence[Mapping[str, Any]]) -> str:
     constraint = _index(runs, "constraint")
     if constraint:
         parts.append(constraint_table(constraint))
+    if any(suite_of(row) is not None for r in runs for row in r["rows"]):
+        parts.append(ood_table(runs))
     parts.append("## Every run\n")
     parts.extend(run_table(r) for r in runs)
     hardware = {json.dumps(r["hardware"], sort_keys=True) for r in runs}

@@ -126,6 +126,7 @@ def test_pretrain_command_rejects_bad_values_before_work(tmp_path):
     assert not out.exists()  # nothing left behind
 
 
+@pytest.mark.heavy  # a benchmark's smoke run
 def test_bench_filter_times_the_vl_encoding_row(capsys):
     """``mjx-hj bench filter --encoder default``: paper Table 4's encoding row for a VL filter
     (two views + constraint text + robot state -> pooled z) is timed, and the networks take z."""

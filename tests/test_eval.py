@@ -208,6 +208,21 @@ def test_report_puts_the_paper_figure_beside_ours():
     assert report.paper_figure("stack_blocks_4", None, "nominal", None, "OC") == 0.0
 
 
+def test_ood_rows_get_their_own_table_with_paper_table_3():
+    main = _results(SR=0.8)
+    ood = _results(SR=0.55, CR=0.4)
+    ood["rows"] = [dict(r, obs="vl", suite="unseen_obstacles") for r in ood["rows"]]
+    report.validate_results(ood)
+    merged = report.merged_report([main, ood])
+    table1 = merged.split("## OOD")[0].split("## Every run")[0]
+    assert "0.800 (0.600)" in table1 and "0.550" not in table1  # the OOD row stays out of Table 1
+    ood_part = merged.split("## OOD")[1].split("## Every run")[0]
+    assert "| unseen_obstacles | Safe Grab |" in ood_part
+    assert "0.550 (0.600)" in ood_part and "0.400 (0.520)" in ood_part  # paper Table 3, Safe Grab
+    with pytest.raises(ValueError, match="suite"):
+        report.validate_results(dict(ood, rows=[dict(ood["rows"][0], suite=3)]))
+
+
 def random_trained(spec, seed=0):
     """A real TrainedFilter with random weights of the shapes ``spec`` implies."""
     from mjx_hj.safety_filter import TrainedFilter

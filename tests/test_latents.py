@@ -112,6 +112,7 @@ build_latents(LatentBuildConfig(**{small!r}), sys.argv[1], workers=0, progress=d
 """
 
 
+@pytest.mark.heavy  # a subprocess recompiles the build; test_cli_builds_and_resumes covers resume
 def test_killed_build_resumes_to_the_same_files(built, tmp_path):
     whole, _ = built
     out = tmp_path / "resumed"

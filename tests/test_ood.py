@@ -357,7 +357,7 @@ def test_agent_view_shows_the_new_colour(name, task):
 
 # One avoid suite and the largest Stack Blocks scene: every other pair shares their code paths
 # (geom_color's stepping is checked against Stack Blocks-3 below); each pair costs a compile.
-STEPPED = [("unseen_obstacles", "safe_grab"), ("color_only", "stack_blocks_4")]
+STEPPED = [pytest.param("unseen_obstacles", "safe_grab", marks=pytest.mark.heavy), ("color_only", "stack_blocks_4")]
 
 
 @pytest.mark.slow
@@ -373,6 +373,7 @@ def test_suite_envs_step_without_nans(name, task):
     assert not np.any(np.asarray(s.info["blown_up"]))
 
 
+@pytest.mark.heavy  # two Stack Blocks step compiles
 @pytest.mark.slow
 def test_stack_cylinders_move_exactly_like_the_training_cubes():
     """geom_color's drawn cylinders collide as the training cubes: the same scene and actions
@@ -400,6 +401,7 @@ def test_eval_suite_refuses_gt_filters(tmp_path):
     assert request.make_env().vocabulary == ("white box", "moka pot", "yellow book")
 
 
+@pytest.mark.heavy  # a 2-scene eval compile; suite envs, texts and resets are checked above
 @pytest.mark.slow
 def test_eval_cli_runs_a_suite_with_the_nominal(tmp_path, capsys):
     out = tmp_path / "run"
@@ -410,3 +412,4 @@ def test_eval_cli_runs_a_suite_with_the_nominal(tmp_path, capsys):
 
     results = json.loads((out / "results.json").read_text())
     assert "moka pot" in json.dumps(results)
+    assert [r["suite"] for r in results["rows"]] == ["unseen_obstacles"]

@@ -112,6 +112,7 @@ def test_every_shipped_filter_records_its_params_hash():
     assert done.stdout.count(": verified") == len(SHIPPED), done.stdout
 
 
+@pytest.mark.heavy  # the VL loop is checked against the GT rollout in test_vl_eval
 @pytest.mark.slow
 def test_shipped_vl_filter_collides_less_than_the_nominal(tmp_path, capsys):
     """`mjx-hj demo --obs vl` on 2 of the fixed scenes: the shipped VL Safe Grab filter, seeing

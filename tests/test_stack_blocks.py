@@ -46,7 +46,7 @@ def test_sizes_and_registry():
     assert env.vocabulary == constraints.STACK_COLORS_4
     assert env.constraint_size == 4 and env.action_size == 7
     assert env.observation_size == 23 + 7 * 4 + 4
-    with pytest.raises(ValueError, match="colours"):
+    with pytest.raises(ValueError, match=r">= 2 distinct \(colour, shape\) blocks, got \[\(.green., .cube.\)\]"):
         make("stack_blocks_3", colors=("green",))
 
 
