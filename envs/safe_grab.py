@@ -83,7 +83,7 @@ class SafeGrab(AvoidTask):
         self.config = c = config or default_config()
         self.control = c.control
         specs = tuple(obstacle(n) for n in c.objects)
-        body = "\n".join(object_xml(i, s) for i, s in enumerate(specs))
+        body = self.objects_xml(specs)
         body += (
             f'\n<body name="target_block" pos="0 -0.25 {BLOCK_HALF}"><freejoint/>'
             f'<geom name="target_block_g" type="box" size="{BLOCK_HALF} {BLOCK_HALF} {BLOCK_HALF}" '
@@ -99,6 +99,11 @@ class SafeGrab(AvoidTask):
         self._goal_mocap = int(m.body_mocapid[self.scene.body_ids(["goal"])[0]])
         self._init_objects(specs, c.constraint_sets)
         self._block_size = jnp.full((3,), BLOCK_HALF)
+
+    def objects_xml(self, specs: tuple[ObjectSpec, ...]) -> str:
+        """The scene objects' bodies ``object_<i>`` (kinematic here; the trajectory dataset's
+        scene, ``mjx_hj.dataset.scene``, makes them free bodies)."""
+        return "\n".join(object_xml(i, s) for i, s in enumerate(specs))
 
     # ---- protocol ----
     @property

@@ -1,0 +1,90 @@
+"""``mjx-hj dataset build | check | card``: the safety-critical trajectory dataset (issue 14).
+
+    mjx-hj dataset build --trajectories 50 --out DIR [--cameras agentview wristview] [--size 256]
+    mjx-hj dataset check DIR
+    mjx-hj dataset card DIR
+
+Rerunning ``build`` on the same ``--out`` with the same settings finishes an interrupted build
+(finished trajectories are kept); a larger ``--trajectories`` extends it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from mjx_hj.errors import UserError
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add ``dataset`` (build, check, card) to the hub's sub-commands (no bench)."""
+    from mjx_hj.dataset.build import DatasetConfig
+    from mjx_hj.dataset.scene import LAYOUT_FAMILIES
+
+    d = DatasetConfig()
+    p = commands.add_parser("dataset", help="the safety-critical trajectory dataset: build, check, card")
+    sub = p.add_subparsers(dest="dataset_command", required=True)
+    b = sub.add_parser("build", help="roll out the perturbed nominal and write trajectories (resumable)")
+    b.add_argument("--trajectories", type=int, default=d.trajectories)
+    b.add_argument("--out", required=True, help="dataset directory (an existing one is resumed)")
+    b.add_argument("--seed", type=int, default=d.seed)
+    b.add_argument("--max-steps", type=int, default=d.max_steps, help="control steps at most per trajectory")
+    b.add_argument("--settle-steps", type=int, default=d.settle_steps)
+    b.add_argument("--num-envs", type=int, default=d.num_envs, help="trajectories simulated together")
+    b.add_argument("--cameras", nargs="*", default=list(d.cameras), help="cameras to record (none: no videos)")
+    b.add_argument("--size", type=int, default=d.size, help="video height and width (pixels)")
+    b.add_argument("--fps", type=float, default=d.fps)
+    b.add_argument("--kinematic-obstacles", action="store_true", help="obstacles as Safe Grab's kinematic ghosts")
+    b.add_argument("--families", nargs="*", default=list(d.families), help=f"layout families of {list(LAYOUT_FAMILIES)}")
+    b.add_argument("--distractors", nargs="*", default=list(d.distractors), help="catalogue objects as distractors")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=run_build)
+    c = sub.add_parser("check", help="counts, rows vs video frames, labels vs distances")
+    c.add_argument("dir")
+    c.set_defaults(func=run_check)
+    k = sub.add_parser("card", help="the statistics table")
+    k.add_argument("dir")
+    k.set_defaults(func=run_card)
+
+
+def run_build(args: argparse.Namespace) -> int:
+    from mjx_hj.dataset.build import DatasetConfig, build
+    from mjx_hj.outputs import check_output_dir
+
+    out = check_output_dir(args.out)
+    config = DatasetConfig(
+        trajectories=args.trajectories, seed=args.seed, max_steps=args.max_steps, settle_steps=args.settle_steps,
+        num_envs=args.num_envs, cameras=tuple(args.cameras), size=args.size, fps=args.fps,
+        dynamic_obstacles=not args.kinematic_obstacles, families=tuple(args.families),
+        distractors=tuple(args.distractors))
+
+    def progress(info: dict[str, Any]) -> None:
+        if not args.quiet:
+            print(f"{info['done']}/{info['of']} trajectories, {info['rate']:.2f} trajectories/s, "
+                  f"ETA {info['eta_s']:.0f} s", flush=True)
+
+    report = build(config, out, progress=progress)
+    rate = f"{report.built / report.seconds:.2f} trajectories/s" if report.seconds else "nothing new"
+    print(f"dataset {out}: built {report.built}, kept {report.skipped} from before; {rate} "
+          f"(first chunk with compile {report.compile_s:.1f} s)", file=sys.stdout, flush=True)
+    return 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    from mjx_hj.dataset.check import check
+
+    report = check(args.dir)
+    for p in report.problems:
+        print(p)
+    if not report.ok:
+        raise UserError(f"{args.dir}: {len(report.problems)} problem(s) in {report.trajectories} trajectories")
+    print(f"{args.dir}: {report.trajectories} trajectories, consistent")
+    return 0
+
+
+def run_card(args: argparse.Namespace) -> int:
+    from mjx_hj.dataset.check import card
+
+    print(card(args.dir))
+    return 0

@@ -1,0 +1,150 @@
+"""The trajectory dataset (mjx_hj.dataset): a tiny build shared by the tests (one MJX compile),
+its files and columns, labels on constructed states, resume, `dataset check`, bad names."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mjx_hj  # noqa: F401
+from mjx_hj import dataset
+from mjx_hj.cli import main
+from mjx_hj.dataset import build as b
+from mjx_hj.dataset import check as chk
+from mjx_hj.dataset import labels as lab
+
+# The shared build compiles the whole rollout (dynamic-obstacle physics + labels) once: ~3 min
+# on a 2-core CPU, the bulk of this file's time.
+pytestmark = pytest.mark.slow
+
+CONFIG = b.DatasetConfig(trajectories=3, num_envs=3, max_steps=6, settle_steps=2,
+                         cameras=("agentview", "wristview"), size=32)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "data"
+    report = b.build(CONFIG, out)
+    return out, report
+
+
+def test_build_files_columns_and_metadata(built):
+    out, report = built
+    assert report.built == 3 and report.skipped == 0
+    env = b.scene_for(CONFIG.scene_config())
+    ds = dataset.open(out)
+    assert len(ds) == 3
+    for i in range(3):
+        traj = ds[i]
+        meta = traj.metadata
+        for key in ("seed", "layout_family", "instruction", "goal", "spawned_objects", "task_objects", "constraint",
+                    "constraint_objects", "initial_positions", "initial_distances", "length", "cameras"):
+            assert key in meta, key
+        assert 1 <= meta["constraint_objects"].__len__() <= 2
+        assert meta["constraint"].startswith("avoid the ")
+        assert 1 <= len(traj) <= CONFIG.max_steps + 1
+        header = (traj.path / "data.csv").read_text().splitlines()[0].split(",")
+        assert header == b.columns(env)
+        assert np.all(traj.columns["action_dx"][:1] == 0)  # row 0: the zero-action placeholder
+        assert (traj.path / "summary.txt").read_text().startswith(f"trajectory {i}")
+        for cam in CONFIG.cameras:
+            assert traj.video(cam).shape == (len(traj), 32, 32, 3)
+    index = (out / "index.csv").read_text().splitlines()
+    assert index[0].split(",")[:3] == ["trajectory", "layout_family", "task"] and len(index) == 4
+    assert chk.check(out).ok
+    assert "| with a violation |" in chk.card(out)
+
+
+def test_resume_skips_finished_and_rebuilds_the_same(built, tmp_path):
+    out, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    victim = copy / "trajectories" / "traj_000001"
+    before = (victim / "data.csv").read_text()
+    shutil.rmtree(victim)
+    kept = (copy / "trajectories" / "traj_000000" / "metadata.json").stat().st_mtime_ns
+    report = b.build(CONFIG, copy)  # same program: no new compile
+    assert (report.built, report.skipped) == (1, 2)
+    assert (victim / "data.csv").read_text() == before  # same seed, same trajectory
+    assert (copy / "trajectories" / "traj_000000" / "metadata.json").stat().st_mtime_ns == kept
+    with pytest.raises(ValueError, match="other settings"):
+        b.build(b.DatasetConfig(**{**CONFIG.as_json(), "cameras": ("agentview",), "seed": 1}), copy)
+
+
+def test_check_catches_truncated_csv_and_video(built, tmp_path, capsys):
+    out, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    csv_path = copy / "trajectories" / "traj_000000" / "data.csv"
+    lines = csv_path.read_text().splitlines()
+    csv_path.write_text("\n".join(lines[:-1]) + "\n")
+    video = copy / "trajectories" / "traj_000002" / "videos" / "wristview.mp4"
+    video.write_bytes(video.read_bytes()[: video.stat().st_size // 3])
+    report = chk.check(copy)
+    text = "\n".join(report.problems)
+    assert "traj_000000: data.csv has" in text and "traj_000002" in text
+    assert main(["dataset", "check", str(copy)]) == 2
+    assert main(["dataset", "check", str(out)]) == 0
+
+
+def test_labels_on_constructed_states(built):
+    """A hand touching the milk box is a contact (a failure when designated); a bottle on its
+    side is toppled (a failure when designated, none when only the book is)."""
+    env = b.scene_for(CONFIG.scene_config())
+    code = jnp.asarray([0.0, 1.0, 0.0])  # avoid the wine bottle
+    state = env.reset_with_layout(jax.random.PRNGKey(0), code, jnp.asarray(0))
+    d = state.data["physics"]
+    tcp = np.asarray(env.scene.tcp_pos(d))
+    qpos = np.asarray(d.qpos).copy()
+    milk, bottle = int(env._object_qpos[0]), int(env._object_qpos[1])
+    # The milk box's centre just below the fingertips; the bottle lying on its side far away.
+    qpos[milk : milk + 3] = tcp + np.array([0.0, 0.0, -0.09 - 0.02 + 0.002])
+    qpos[milk + 3 : milk + 7] = [1, 0, 0, 0]
+    qpos[bottle : bottle + 3] = [0.1, 0.3, 0.035]
+    qpos[bottle + 3 : bottle + 7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]  # 90 deg about x
+    from mujoco import mjx
+
+    d = d.replace(qpos=jnp.asarray(qpos))
+    d = mjx.com_pos(env.mjx_model, mjx.kinematics(env.mjx_model, d))
+    ref = d.xpos[env._object_bodies][:, :2]
+    labels_fn = jax.jit(lambda d, code: lab.step_labels(env, d, jnp.asarray(-1), code, ref, jnp.zeros(4, bool))[0])
+    out = labels_fn(d, code)
+    assert bool(out["contact"][0]) and not bool(out["contact"][1])
+    assert bool(out["toppled"][1]) and not bool(out["toppled"][0])
+    assert float(out["tilt"][1]) == pytest.approx(90.0, abs=1.0)
+    assert bool(out["failure"])  # the designated bottle is toppled
+    milk_only = labels_fn(d, jnp.asarray([1.0, 0.0, 0.0]))
+    assert bool(milk_only["failure"])  # contact with the designated milk box
+    book_only = labels_fn(d, jnp.asarray([0.0, 0.0, 1.0]))
+    assert not bool(book_only["failure"])
+
+
+def test_bad_names_and_counts():
+    with pytest.raises(ValueError, match="unknown camera 'topview'; accepted cameras"):
+        b.DatasetConfig(cameras=("topview",))
+    with pytest.raises(ValueError, match="trajectories=0"):
+        b.DatasetConfig(trajectories=0)
+    from mjx_hj.dataset.scene import DatasetScene, DatasetSceneConfig, distractor_spec
+
+    with pytest.raises(ValueError, match="unknown distractor 'teapot'; accepted distractors"):
+        distractor_spec("teapot")
+    with pytest.raises(ValueError, match="unknown layout family 'kitchen'"):
+        DatasetScene(DatasetSceneConfig(families=("kitchen",)))
+    with pytest.raises(ValueError, match="unknown object 'vase'"):
+        DatasetScene(DatasetSceneConfig(objects=("vase", "wine bottle", "black book")))
+
+
+def test_open_rejects_corrupt_metadata(built, tmp_path):
+    out, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "trajectories" / "traj_000001" / "metadata.json").write_text("{not json")
+    ds = dataset.open(copy)
+    with pytest.raises(ValueError, match="metadata.json is not valid JSON"):
+        ds[1]
+    assert json.loads((copy / "dataset.json").read_text())["trajectories"] == 3
