@@ -20,7 +20,7 @@ from mjx_hj.dataset import labels as lab
 
 # The shared build compiles the whole rollout (dynamic-obstacle physics + labels) once: ~3 min
 # on a 2-core CPU, the bulk of this file's time.
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.heavy  # one rollout compile of the dataset scene, ~3 min on 2 cores
 
 CONFIG = b.DatasetConfig(trajectories=3, num_envs=3, max_steps=6, settle_steps=2,
                          cameras=("agentview", "wristview"), size=32)

@@ -19,7 +19,7 @@ STEPS = 90
 CHUNK = 10  # scenes per batch: at 50 at once the Stack Blocks-4 rollout hung in XLA (all threads idle)
 
 
-@pytest.mark.slow
+@pytest.mark.heavy  # 50 fixed scenes per task; test_stack_blocks checks the nominal breaks the order
 @pytest.mark.parametrize("task", ["stack_blocks_3", "stack_blocks_4"])
 def test_nominal_order_correctness_is_zero_on_the_fixed_scenes(task):
     env = make(task)
