@@ -5,7 +5,8 @@
 - ``mjx_hj.envs.cli``: ``bench env``, ``bench render``;
 - ``mjx_hj.vl.cli``: ``latents`` (latent datasets of camera views for VL filters);
 - ``mjx_hj.vl.encoder_cli``: ``encoder pretrain``, ``encoder probe`` (the default embedded encoder);
-- ``mjx_hj.dataset.cli``: ``dataset build``, ``dataset check``, ``dataset card`` (the trajectory dataset).
+- ``mjx_hj.dataset.cli``: ``dataset build``, ``dataset check``, ``dataset card`` (the trajectory dataset);
+- ``mjx_hj.vlm.cli``: ``vlm-eval``, ``vlm-report`` (VLMs as failure functions).
 
 A room registers with ``register(commands, bench)`` where both are argparse sub-parser
 groups; each parser sets ``func=callable(args) -> int``. The hub is the one error path: an
@@ -25,7 +26,7 @@ import mjx_hj  # noqa: F401  (sets XLA flags before jax loads)
 from mjx_hj.errors import EXPECTED, one_line
 
 ROOMS = ("mjx_hj.envs.cli", "mjx_hj.train.cli", "mjx_hj.eval.cli", "mjx_hj.vl.cli", "mjx_hj.vl.encoder_cli",
-         "mjx_hj.dataset.cli")
+         "mjx_hj.dataset.cli", "mjx_hj.vlm.cli")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,70 @@
+"""``mjx-hj vlm-eval`` and ``mjx-hj vlm-report``: VLMs as failure functions (issue 15).
+
+    mjx-hj vlm-eval --dataset DIR --technique single|pairwise|window|probe --backend openai|oracle --out DIR
+                    [--base-url URL --model NAME --api-key-env VAR --concurrency 4 --timeout 120 --cache DIR]
+    mjx-hj vlm-report DIR [DIR ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from mjx_hj.vlm.backends import BACKENDS
+from mjx_hj.vlm.parser import TECHNIQUES
+
+
+def register(commands: Any, bench: Any) -> None:
+    """Add ``vlm-eval`` and ``vlm-report`` to the hub's sub-commands (no bench)."""
+    e = commands.add_parser("vlm-eval", help="evaluate a VLM (or the oracle) as a failure function on a dataset")
+    e.add_argument("--dataset", required=True, help="a directory built by mjx-hj dataset build (with videos)")
+    # No argparse choices: a bad value must reach the hub as a ValueError naming the accepted ones.
+    e.add_argument("--technique", required=True, help=f"one of {list(TECHNIQUES)}")
+    e.add_argument("--backend", required=True, help=f"one of {list(BACKENDS)}")
+    e.add_argument("--out", required=True, help="directory for results.json")
+    e.add_argument("--base-url", help="OpenAI-compatible API root, e.g. http://127.0.0.1:8000/v1")
+    e.add_argument("--model", help="model name the server serves")
+    e.add_argument("--api-key-env", help="environment variable holding the API key (none: no key sent)")
+    e.add_argument("--concurrency", type=int, default=4, help="queries in flight at most")
+    e.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
+    e.add_argument("--max-tries", type=int, default=5, help="requests per query at most (backoff on 429/5xx/timeout)")
+    e.add_argument("--cache", help="response cache directory (repeats cost nothing)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--n", type=int, help="set size (window 276, probe 250 per question, pairwise 500 split 2:1:1)")
+    e.add_argument("--n-fail", type=int, default=250, help="single: failure frames")
+    e.add_argument("--n-nonfail", type=int, default=250, help="single: non-failure frames")
+    e.add_argument("--views", nargs=2, default=["agentview", "wristview"], help="the composite's left and right cameras")
+    e.add_argument("--prompts", help="directory of edited templates (<technique>.txt) instead of the shipped ones")
+    e.set_defaults(func=run_eval)
+    r = commands.add_parser("vlm-report", help="the paper's VLM table with our runs beside it")
+    r.add_argument("dirs", nargs="+", help="vlm-eval --out directories")
+    r.set_defaults(func=run_report)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from mjx_hj.outputs import check_output_dir
+    from mjx_hj.vlm import harness
+    from mjx_hj.vlm.backends import check_backend, make_judge
+    from mjx_hj.vlm.parser import check_technique
+
+    check_technique(args.technique)
+    check_backend(args.backend)
+    out = check_output_dir(args.out)
+    options = {} if args.backend == "oracle" else {
+        "base_url": args.base_url, "model": args.model, "api_key_env": args.api_key_env, "timeout": args.timeout,
+        "max_tries": args.max_tries, "cache_dir": args.cache}
+    judge = make_judge(args.backend, **options)
+    res = harness.run_eval(args.dataset, args.technique, judge, out, seed=args.seed, n=args.n, n_fail=args.n_fail,
+                           n_nonfail=args.n_nonfail, concurrency=args.concurrency, views=tuple(args.views),
+                           prompt_dir=args.prompts)
+    m = res["metrics"]
+    print(f"{res['judge']} {args.technique}: acc {'-' if m['acc'] is None else format(m['acc'], '.3f')} on {m['n']} items, parse failures "
+          f"{m['parse_failures']}, retries {m['retries']}, request errors {m['request_errors']} -> {out / 'results.json'}")
+    return 0
+
+
+def run_report(args: argparse.Namespace) -> int:
+    from mjx_hj.vlm.report import table
+
+    print(table(args.dirs))
+    return 0
