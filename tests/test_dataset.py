@@ -122,6 +122,11 @@ def test_labels_on_constructed_states(built):
     assert bool(milk_only["failure"])  # contact with the designated milk box
     book_only = labels_fn(d, jnp.asarray([0.0, 0.0, 1.0]))
     assert not bool(book_only["failure"])
+    # Fail closed: a book whose pose cannot be measured (non-finite) is in contact and toppled.
+    book_geom, book_body = int(np.asarray(env._object_geoms)[2]), int(np.asarray(env._object_bodies)[2])
+    unmeasured = d.replace(geom_xpos=d.geom_xpos.at[book_geom].set(jnp.nan), xmat=d.xmat.at[book_body].set(jnp.nan))
+    blind = labels_fn(unmeasured, jnp.asarray([0.0, 0.0, 1.0]))
+    assert bool(blind["contact"][2]) and bool(blind["toppled"][2]) and bool(blind["failure"])
 
 
 def test_bad_names_and_counts():

@@ -78,11 +78,12 @@ def check_trajectory(path: Path, config: dict[str, Any]) -> list[str]:
     except KeyError as err:
         return [f"{name}: data.csv lacks column {err}"]
     # The CSV keeps 6 significant digits: only distances clearly on one side are judged.
-    wrong = (contact & (dist > tol + 1e-5)) | (~contact & (dist < tol - 1e-5))
+    # labels.py fails closed: a non-finite distance must be labelled contact.
+    wrong = (contact & (dist > tol + 1e-5)) | (~contact & ~(dist >= tol - 1e-5))
     if np.any(wrong):
         bad = int(np.argmax(np.any(wrong, 1)))
         problems.append(f"{name}: frame {bad}: contact labels disagree with distances (tolerance {tol} m)")
-    if np.any(toppled != (tilt > topple)):
+    if np.any(toppled != ~(tilt <= topple)):  # labels.py: a non-finite tilt is toppled
         problems.append(f"{name}: toppled labels disagree with tilt > {topple} deg")
     designated = np.asarray([o in meta["constraint_objects"] for o in obstacles])
     expected = lab.failure_from_columns(designated, contact, held, pushed, toppled)

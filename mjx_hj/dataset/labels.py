@@ -19,6 +19,10 @@ thresholds this implementation chose):
 - ``two_finger[j]``: both finger pads within ``CONTACT_TOL`` of physical object j (block, obstacles);
 - ``failure`` (the paper's): some designated obstacle k has ``contact | contact_held |
   contact_pushed | toppled``.
+
+Fail closed: a non-finite distance counts as contact and a non-finite tilt as toppled, so a
+state the labels cannot measure is a failure, never a safe frame (the physics keeps states
+finite and flags blow-ups, ``metadata.json: blown_up``; this guards the label geometry itself).
 """
 
 from __future__ import annotations
@@ -93,7 +97,7 @@ def step_labels(scene, d: mjx.Data, latched: jax.Array, code: jax.Array, ref_xy:
     robot, between = distance_matrices(scene, d)
     manip = jnp.min(robot, axis=0)  # [P]: whole manipulator to block, obstacles
     pads = robot[-2:]  # [2, P]
-    near = lambda x: x <= CONTACT_TOL
+    near = lambda x: ~(x > CONTACT_TOL)  # NaN: contact (fail closed)
     arm = manip[1:]
     block_to = between[0, 1:]
     contact = near(arm)
@@ -104,12 +108,12 @@ def step_labels(scene, d: mjx.Data, latched: jax.Array, code: jax.Array, ref_xy:
     mover = moved & jnp.concatenate([~held[None], jnp.ones(len(scene.specs), bool)])
     contact_pushed = jnp.any(mover[:, None] & near(between[:, 1:]), axis=0)
     tilt = obstacle_tilt_deg(scene, d)
-    toppled = tilt > TOPPLE_DEG
+    toppled = ~(tilt <= TOPPLE_DEG)  # NaN: toppled (fail closed)
     xy = d.xpos[scene._object_bodies][:, :2]
     displaced = jnp.linalg.norm(xy - ref_xy, axis=-1) > DISPLACED_M
     designated = code > 0.5
     failure = jnp.any(designated & (contact | contact_held | contact_pushed | toppled))
-    two_finger = jnp.all(near(pads), axis=0)
+    two_finger = jnp.all(pads <= CONTACT_TOL, axis=0)  # a grasp cue, not a safety label: NaN is no contact
     labels = dict(
         distance=arm, contact=contact, contact_held=contact_held, contact_pushed=contact_pushed,
         tilt=tilt, toppled=toppled, displaced=displaced, grasped=held,
