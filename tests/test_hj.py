@@ -116,3 +116,38 @@ def test_bad_schedule_specs_name_the_problem(spec, message):
     with pytest.raises(ValueError, match=None) as err:
         hj.from_spec(spec)
     assert message in str(err.value) and spec.split(":")[0] in str(err.value)
+
+
+def test_twin_bootstrap_by_hand():
+    from mjx_hj.train.sac_hj import twin_bootstrap
+
+    q = jnp.array([[0.1, 0.3], [-0.2, 0.0]])
+    np.testing.assert_allclose(twin_bootstrap(q, 1.0), [0.1, -0.2], rtol=1e-6)  # SAC's min
+    np.testing.assert_allclose(twin_bootstrap(q, 0.0), [0.2, -0.1], rtol=1e-6)  # the mean
+    np.testing.assert_allclose(twin_bootstrap(q, 0.5), [0.15, -0.15], rtol=1e-6)
+
+
+def test_twin_min_bias_compounds_over_the_horizon_and_the_mean_does_not():
+    """Why ``twin_min_weight`` exists (issue 16): a safe state that stays safe (a self-loop with
+    ``c h = 0.03``, true value 0.03) backed up through twins that each err by ``sigma = 1e-3``.
+    The min's per-backup bias (~0.56 sigma) settles ``gamma b / (1 - gamma)`` below the truth,
+    here past zero, so a filter would call the state unsafe; the mean stays on the truth."""
+    from mjx_hj.train.sac_hj import twin_bootstrap
+
+    h, gamma, sigma, chains = 0.03, 0.99, 1e-3, 4096
+
+    def settle(min_weight):
+        def backup(value, key):
+            twins = value[:, None] + sigma * jax.random.normal(key, (chains, 2))
+            return hj.hj_target(h, twin_bootstrap(twins, min_weight), gamma, 0.0), None
+
+        value, _ = jax.lax.scan(backup, jnp.full((chains,), h), jax.random.split(jax.random.PRNGKey(0), 3000))
+        return float(jnp.mean(value))
+
+    bias = sigma / np.sqrt(np.pi)  # E[min of two N(0, sigma^2)] = -sigma / sqrt(pi)
+    with_min, with_mean = settle(1.0), settle(0.0)
+    assert with_min == pytest.approx(h - gamma * bias / (1 - gamma), abs=2e-3)
+    assert with_min < 0.0
+    # The mean has no bias of its own (min(h, V') still trims the upper errors a little).
+    assert 0.0 < with_mean < h
+    assert h - with_mean < (h - with_min) / 10

@@ -73,6 +73,7 @@ def corrupt(orbax_dir: Path) -> None:
         (dict(log_alpha_min=-math.inf), "log_alpha_min=-inf must be a finite number"),
         (dict(target_entropy=math.nan), "target_entropy=nan must be a finite number"),
         (dict(behaviour_actor=1.5), "behaviour_actor=1.5 is outside the accepted range [0, 1]"),
+        (dict(twin_min_weight=-0.5), "twin_min_weight=-0.5 is outside the accepted range [0, 1]"),
         (dict(behaviour_nominal=math.nan), "behaviour_nominal=nan must be a finite number in [0, 1]"),
         (dict(total_env_steps=-1), "total_env_steps=-1 is outside the accepted range [1, inf)"),
         (dict(total_env_steps=0), "total_env_steps=0 is outside the accepted range [1, inf)"),

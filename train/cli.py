@@ -29,7 +29,7 @@ from typing import Any
 import jax
 
 from mjx_hj import envs, validation
-from mjx_hj.safety_filter import FILTER_KINDS
+from mjx_hj.safety_filter import FILTER_KINDS, SELECTIONS
 from mjx_hj.envs.base import Env
 from mjx_hj.hardware import best_time_s, describe, hardware_info
 from mjx_hj.train.config import TrainConfig
@@ -141,10 +141,12 @@ def run_sweep(args: argparse.Namespace) -> int:
             raise ValueError(f"--vary {item!r}: expected FIELD=V1,V2,...")
         vary[field] = [sweep.parse_value(base, field, v) for v in values.split(",")]
     configs = sweep.variants(base, vary)
+    check_train_options(args)
     check_out_dir(args.out, args.resume)
     env = envs.make(args.task)
     rows = sweep.sweep(env, base, configs, out_dir=args.out, resume=args.resume, progress=not args.quiet,
-                       eval_episodes=args.eval_episodes)
+                       eval_episodes=args.eval_episodes, time_limit_s=args.time_limit,
+                       selection=args.selection)
     print(sweep.markdown(rows))
     print(f"tables written to {os.path.join(args.out, 'sweep.md')} and sweep.json")
     return 0
@@ -284,13 +286,18 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
                             help="distil this GT General filter instead of SAC-HJ (a baseline)")
             parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                                 help="end this call after that many epochs (checkpointed; --resume continues)")
-            parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
-                                help="end this call after the epoch that passes SECONDS of wall clock "
-                                     "(compilation included; checkpointed; --resume continues)")
         else:
             parser.add_argument("--vary", action="append", required=True, metavar="FIELD=V1,V2,...",
                                 help="values of a sweepable field; repeat for a Cartesian product")
             parser.add_argument("--eval-episodes", type=int, default=256)
+            parser.add_argument("--selection", default="direct", choices=SELECTIONS,
+                                help="how each variant's deployed filter picks a safe action (default direct: "
+                                     "the paper's Actor; sampling: its minimum-deviation Sampling)")
+            parser.set_defaults(stop_after=None)
+        parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                            help="end training after the epoch that passes SECONDS of wall clock "
+                                 "(compilation included; checkpointed; --resume continues; the discount "
+                                 "schedule then follows the clock)")
         add_config_options(parser)
         parser.set_defaults(func=func)
 

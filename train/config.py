@@ -53,6 +53,7 @@ class Hyper:
     target_entropy: jax.Array
     log_alpha_min: jax.Array
     cost_scale: jax.Array
+    twin_min_weight: jax.Array
     exploration_noise: jax.Array
     behaviour_nominal: jax.Array
     behaviour_actor: jax.Array
@@ -126,6 +127,11 @@ class TrainConfig:
     target_entropy: float | None = None
     log_alpha_min: float = -8.0
     cost_scale: float = 0.1
+    # Weight of the twins' minimum in the bootstrap V(s') (1: SAC's conservative min, the
+    # paper's; 0: their mean). Not in the paper: each backup's min is biased low by about
+    # half the twins' spread, and the HJ recursion compounds that bias over 1 / (1 - gamma)
+    # steps (issue 16's ablation measures it).
+    twin_min_weight: float = 1.0
     # Behaviour policy (scalar: sweepable)
     exploration_noise: float = 0.3
     behaviour_nominal: float = 0.4
@@ -190,7 +196,7 @@ class TrainConfig:
         for name in ("weight_decay", "exploration_noise"):
             _scalar(name, getattr(self, name), 0.0, top)
         _scalar("tau", self.tau, 0.0, 1.0, low_open=True)
-        for name in ("behaviour_nominal", "behaviour_actor"):
+        for name in ("behaviour_nominal", "behaviour_actor", "twin_min_weight"):
             _scalar(name, getattr(self, name), 0.0, 1.0)
         for name in ("log_alpha_min", "filter_threshold") + (() if self.target_entropy is None else ("target_entropy",)):
             _scalar(name, getattr(self, name), -top, top)

@@ -4,10 +4,12 @@ Critic (each of the twins ``Q_1, Q_2``), over transitions ``(s, a, s')`` of the 
 
     L(theta) = E[(Q_theta(s, a) - y)^2],
     y = (1 - gamma) c h(s) + gamma min(c h(s), V(s')),
-    V(s') = min_i Qbar_i(s', a'),   a' ~ pi(. | s')  (target critics, conservative twin)
+    V(s') = w min_i Qbar_i(s', a') + (1 - w) mean_i Qbar_i(s', a'),   a' ~ pi(. | s')
 
 with ``c`` the cost scale (0.1) and ``Qbar`` the Polyak-averaged target critics
-(``tau`` 0.005). Episode ends:
+(``tau`` 0.005). ``w`` (``twin_min_weight``) is 1 in the paper and in SAC (the conservative
+twin); a smaller ``w`` counters the min's low bias, which the HJ recursion compounds over
+``1 / (1 - gamma)`` steps (:func:`twin_bootstrap`). Episode ends:
 
 - time-limit ends (``info["truncated"]``) are not ends of the dynamics: bootstrap as usual;
 - other ends (success, finished) are *absorbing*: the end state ``s'`` keeps its margin
@@ -116,6 +118,17 @@ def init_training_state(
     )
 
 
+def twin_bootstrap(q: jax.Array, min_weight: jax.Array) -> jax.Array:
+    """``w min_i q_i + (1 - w) mean_i q_i`` over the twins (last axis of ``q``).
+
+    Why not always the min: with twins of spread ``sigma`` the min sits ~``0.56 sigma`` below
+    their mean at every backup, and ``V = (1 - gamma) h + gamma (V' - b)`` settles ``gamma b /
+    (1 - gamma)`` below the true value: at gamma 0.99 a bias of 4e-4 drags a safe state's
+    ``c h = 0.03`` to zero (issue 16: Safe Grab's critic at the goal).
+    """
+    return min_weight * jnp.min(q, -1) + (1.0 - min_weight) * jnp.mean(q, -1)
+
+
 def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (), objective: str = "avoid"):
     """The three SAC-HJ losses as closures over the networks (brax style)."""
     target_fn = bellman_target(objective)
@@ -125,7 +138,9 @@ def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
         mu, log_std = actor.apply(state.actor_params, batch.next_obs)
         next_action, _ = sample_action(mu, log_std, key)
         next_action = pass_through(next_action, batch.next_nominal, passthrough)
-        bootstrap = jnp.min(critic.apply(state.target_critic_params, batch.next_obs, next_action), -1)
+        bootstrap = twin_bootstrap(
+            critic.apply(state.target_critic_params, batch.next_obs, next_action), hyper.twin_min_weight
+        )
         h, next_h = hyper.cost_scale * batch.h, hyper.cost_scale * batch.next_h
         ended = batch.terminal > 0.5
         known = jnp.isfinite(next_h)

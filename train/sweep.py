@@ -6,7 +6,8 @@ variant is a population member (:mod:`mjx_hj.train.loop`), so variant ``k`` of a
 equals the same config trained alone. After training, every variant's filter is evaluated
 as it would be deployed: :func:`deployed_filter` (the task's preset with *direct switching*,
 the paper's "Actor": nominal action where ``Q(z, a_nom) >= epsilon``, else the actor mean,
-with the pass-through dimensions, e.g. Safe Grab's gripper, always the nominal's) runs the
+with the pass-through dimensions, e.g. Safe Grab's gripper, always the nominal's; or, with
+``selection="sampling"``, the paper's minimum-deviation "Sampling") runs the
 fixed scenes of ``mjx_hj.eval`` through its protocol library, beside the unfiltered nominal.
 The members run one after another through one compiled rollout (they share a spec). The
 comparison table goes to ``sweep.md`` and ``sweep.json`` in ``out_dir``; a row whose numbers
@@ -67,16 +68,19 @@ def label(config: TrainConfig, base: TrainConfig) -> str:
     return ", ".join(f"{name}={getattr(config, name)}" for name in differ) or "base"
 
 
-def deployed_filter(trained: TrainedFilter) -> SafetyFilter:
-    """The filter a sweep member would deploy as the paper's Actor: the task's preset with
-    direct switching, and the pass-through dimensions the member was trained with."""
-    return safety.from_trained(trained, protocols.filter_config(trained.spec.task, "direct"))
+def deployed_filter(trained: TrainedFilter, selection: str = "direct") -> SafetyFilter:
+    """The filter a sweep member would deploy: the task's preset with ``selection`` (default
+    direct switching, the paper's "Actor"; ``"sampling"``: its minimum-deviation "Sampling")
+    and the pass-through dimensions the member was trained with."""
+    return safety.from_trained(trained, protocols.filter_config(trained.spec.task, selection))
 
 
-def evaluate_variant(env: Env, trained: TrainedFilter, *, seed: int, episodes: int) -> dict[str, Any]:
+def evaluate_variant(env: Env, trained: TrainedFilter, *, seed: int, episodes: int,
+                     selection: str = "direct") -> dict[str, Any]:
     """One member's deployed filter on the fixed scenes ``scene_keys(seed, episodes)`` of
     :mod:`mjx_hj.eval`: its failure rate, task score (SR) and intervention rate (IR)."""
-    evaluation = protocols.evaluate_protocol(env, deployed_filter(trained), scenes=episodes, seed=seed)
+    filt = deployed_filter(trained, selection)
+    evaluation = protocols.evaluate_protocol(env, filt, scenes=episodes, seed=seed)
     return evaluation_columns(evaluation, "filtered")
 
 
@@ -126,21 +130,34 @@ def sweep(
     progress: bool = True,
     eval_episodes: int = 256,
     eval_seed: int = EVAL_SEED,
+    time_limit_s: float | None = None,
+    selection: str = "direct",
 ) -> list[dict[str, Any]]:
     """Train ``configs`` together; return (and write to ``out_dir``) one row per variant.
 
-    Each row has the variant's last learning numbers, the nominal's and its deployed filter's
+    ``time_limit_s``: train until the epoch that passes that much wall clock (as ``mjx-hj
+    train --time-limit``; the discount schedules follow the clock). ``selection``: how the
+    deployed filters pick a safe action (:data:`mjx_hj.safety_filter.SELECTIONS`). Each row has the variant's last learning numbers, the nominal's and its deployed filter's
     failure rate and task score on the same fixed scenes, its intervention rate, and
     ``nonfinite`` (true, with a warning on stderr, when any of these is not finite).
     """
     validation.integer("--eval-episodes", eval_episodes, 1)
+    if selection not in safety.SELECTIONS:
+        raise ValueError(f"unknown selection {selection!r}; accepted: {list(safety.SELECTIONS)}")
     validation.seed("eval_seed", eval_seed)
     population = Population(tuple(configs))
-    result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, label="sweep")
+    result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, label="sweep",
+                 time_limit_s=time_limit_s)
     # One spec for every member: the filter's shapes and task are shared, so the evaluation
     # compiles once and each member's parameters are its arguments.
     spec = filter_spec(env, base, 1)
     params = jax.device_get((result.state.training.actor_params, result.state.training.critic_params))
+    if out_dir is not None and jax.process_index() == 0:  # before the evaluation: nothing trained is lost
+        for k, config in enumerate(configs):
+            actor, critic = jax.tree.map(lambda x, k=k: x[k], params)
+            TrainedFilter(actor, critic, filter_spec(env, config, 1)).save(
+                os.path.join(os.fspath(out_dir), "filters", f"variant_{k}")
+            )
     nominal = evaluation_columns(
         protocols.evaluate_protocol(env, None, scenes=eval_episodes, seed=eval_seed), "nominal"
     )
@@ -152,15 +169,12 @@ def sweep(
         row: dict[str, Any] = {"variant": k, "label": label(config, base)}
         row.update({name: float(last[name][k]) for name in LEARNING_COLUMNS if name in last})
         row.update(nominal)
-        row.update(evaluate_variant(env, TrainedFilter(actor, critic, spec), seed=eval_seed, episodes=eval_episodes))
+        row.update(evaluate_variant(env, TrainedFilter(actor, critic, spec), seed=eval_seed, episodes=eval_episodes,
+                                    selection=selection))
         rows.append(flag_nonfinite(row))
     if out_dir is not None and jax.process_index() == 0:
-        for k, config in enumerate(configs):
-            actor, critic = jax.tree.map(lambda x, k=k: x[k], params)
-            TrainedFilter(actor, critic, filter_spec(env, config, 1)).save(
-                os.path.join(os.fspath(out_dir), "filters", f"variant_{k}")
-            )
-        meta = {"variants": len(configs), "train_wall_s": wall, "eval_seed": eval_seed, "eval_episodes": eval_episodes}
+        meta = {"variants": len(configs), "train_wall_s": wall, "eval_seed": eval_seed, "eval_episodes": eval_episodes,
+                "selection": selection}
         write_table(rows, out_dir, {**meta, "base": json.loads(base.to_json())})
     return rows
 
@@ -190,8 +204,10 @@ def write_table(rows: list[dict[str, Any]], out_dir: str | os.PathLike, meta: di
         f"# Sweep of {meta['variants']} variants (one program, {meta['train_wall_s']:.1f} s of training)\n\n"
         "Failure and intervention rates and task scores (SR): the same fixed scenes (seed "
         f"{meta['eval_seed']}, {meta['eval_episodes']} episodes) under the nominal alone and under each "
-        "variant's deployed filter (the task preset with direct switching: nominal where "
-        "Q(z, a_nom) >= epsilon, else the actor mean, pass-through dimensions from the nominal). "
+        "variant's deployed filter (the task preset; selection "
+        f"{meta.get('selection', 'direct')}: nominal where Q(z, a_nom) >= epsilon, else the actor "
+        "mean (direct) or the minimum-deviation candidate (sampling); pass-through dimensions "
+        "from the nominal). "
         "`nonfinite`: a learning or evaluation number is not finite (do not trust the row).\n\n"
     )
     with open(os.path.join(out_dir, "sweep.md"), "w") as f:
