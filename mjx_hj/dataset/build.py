@@ -40,6 +40,7 @@ import numpy as np
 
 from mjx_hj import validation
 from mjx_hj.dataset import labels as lab
+from mjx_hj.dataset.reader import DIAGNOSTIC_SUFFIX
 from mjx_hj.dataset.scene import DEFAULT_DISTRACTORS, LAYOUT_FAMILIES, RECEPTACLE, TASK_OBJECT, DatasetScene, DatasetSceneConfig
 from mjx_hj.envs import render
 from mjx_hj.envs.manipulation import PickPlaceGains, pick_place_action, quat_yaw
@@ -50,6 +51,7 @@ INSTRUCTION = "put the red block in the goal region"
 GOAL = "(In red_block goal_region)"
 TRAJ_DIR = "trajectories"
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "grip")
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,11 +66,13 @@ class DatasetConfig:
     cameras: tuple[str, ...] = ()
     size: int = 256
     fps: float = 10.0
+    diagnostic: bool = True  # also write videos/<camera>_diagnostic.mp4 (labels drawn on the frames)
     dynamic_obstacles: bool = True
     families: tuple[str, ...] = LAYOUT_FAMILIES
     distractors: tuple[str, ...] = DEFAULT_DISTRACTORS
+    designation: str = "in the way"  # which obstacles the constraint names (scene.DESIGNATIONS)
     # Per-trajectory perturbations of the scripted nominal, drawn uniformly in these ranges.
-    noise_std: tuple[float, float] = (0.0, 0.3)  # Gaussian noise on the translation command
+    noise_std: tuple[float, float] = (0.0, 0.15)  # Gaussian noise on the translation command
     hover: tuple[float, float] = (0.04, 0.12)  # m above the block before descending
     transport_height: tuple[float, float] = (0.0, 0.10)  # m above the goal while carrying (low hits)
     speed: tuple[float, float] = (0.5, 1.0)  # fraction of full translation speed
@@ -96,7 +100,8 @@ class DatasetConfig:
 
     def scene_config(self) -> DatasetSceneConfig:
         return DatasetSceneConfig(episode_length=self.max_steps, dynamic_obstacles=self.dynamic_obstacles,
-                                  families=self.families, distractors=self.distractors)
+                                  families=self.families, distractors=self.distractors,
+                                  designation=self.designation)
 
     def as_json(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
@@ -147,6 +152,7 @@ def _program(scene_config, max_steps, settle_steps, noise_std, hover, transport_
         params = dict(noise_std=_uniform(kp[0], noise_std), hover=_uniform(kp[1], hover),
                       transport_height=_uniform(kp[2], transport_height), speed=_uniform(kp[3], speed))
         gains = PickPlaceGains(hover=params["hover"], transport_height=params["transport_height"])
+        code = env.designate(k_scene, family, code)
         state = env.reset_with_layout(k_scene, code, family)
         settle = jnp.zeros(7).at[6].set(-1.0)  # no motion, gripper open
         n = len(env.specs)
@@ -277,9 +283,38 @@ def _summary(meta: dict[str, Any]) -> str:
         f"length: {meta['length']} frames ({meta['steps']} actions); success: {meta['success']}; "
         f"violation: {meta['violation']} ({meta['failure_frames']} failure frames, first at {meta['first_failure_frame']})",
         f"nominal perturbation: " + ", ".join(f"{k}={v:.3f}" for k, v in meta["perturbation"].items()),
-        f"cameras: {', '.join(meta['cameras']) or 'none'}",
+        f"cameras: {', '.join(meta['cameras']) or 'none'}; videos: {', '.join(meta['videos']) or 'none'}",
     ]
     return "\n".join(lines) + "\n"
+
+
+def video_names(cameras: tuple[str, ...] | list[str], diagnostic: bool) -> list[str]:
+    """The MP4 file stems under ``videos/``: each camera raw, then (``diagnostic``) with labels drawn."""
+    return [*cameras, *(f"{c}{DIAGNOSTIC_SUFFIX}" for c in cameras if diagnostic)]
+
+
+def diagnostic_captions(object_names: tuple[str, ...], obstacle_names: tuple[str, ...], rec: dict[str, np.ndarray],
+                        length: int, designated: list[str]) -> list[list[str]]:
+    """The text drawn on each diagnostic frame: step index, grasp state, manipulator-obstacle
+    distances in cm (``*`` marks a designated obstacle) and the failure label."""
+    out = []
+    for t in range(length):
+        g = int(rec["grasped_object"][t])
+        lines = [f"step {t}", f"grasp: {object_names[g] if g >= 0 else 'none'}"]
+        for k, o in enumerate(obstacle_names):
+            mark = "*" if o in designated else ""
+            lines.append(f"{mark}{o}: {100 * float(rec['distance'][t, k]):.1f} cm")
+        if bool(rec["failure"][t]):
+            lines.append("FAILURE")
+        out.append(lines)
+    return out
+
+
+def diagnostic_frames(frames: np.ndarray, captions: list[list[str]]) -> np.ndarray:
+    """``frames`` [T, H, W, 3] with ``captions[t]`` drawn on frame t (the diagnostic video)."""
+    from mjx_hj.envs.video import overlay_text
+
+    return overlay_text(frames, captions)
 
 
 def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index: int, result: dict[str, Any],
@@ -315,6 +350,7 @@ def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
         "blown_up": bool(np.any(rec["blown_up"][:length] > 0.5)),
         "perturbation": {k: float(v) for k, v in result["params"].items()},
         "cameras": list(config.cameras), "size": config.size, "fps": config.fps,
+        "videos": video_names(config.cameras, config.diagnostic),
         "dynamic_obstacles": config.dynamic_obstacles,
         "thresholds": {"contact_tol_m": lab.CONTACT_TOL, "topple_deg": lab.TOPPLE_DEG, "displaced_m": lab.DISPLACED_M},
     }
@@ -336,9 +372,13 @@ def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
             mocap_pos=np.broadcast_to(np.asarray(result["mocap_pos"]), (length, *np.shape(result["mocap_pos"]))),
             mocap_quat=np.broadcast_to(np.asarray(result["mocap_quat"]), (length, *np.shape(result["mocap_quat"]))))
         (tmp / "videos").mkdir()
+        captions = (diagnostic_captions(env.object_names, env.obstacle_names, rec, length, designated)
+                    if config.diagnostic else None)
         for cam in config.cameras:
             frames = render.render_rollout(env.mj_model, states, cam, config.size, config.size, renderer=renderer)
             write_mp4(frames, tmp / "videos" / f"{cam}.mp4", fps=config.fps)
+            if captions is not None:
+                write_mp4(diagnostic_frames(frames, captions), tmp / "videos" / f"{cam}{DIAGNOSTIC_SUFFIX}.mp4", fps=config.fps)
     _write_text(tmp / "summary.txt", _summary(meta))
     _write_text(tmp / "metadata.json", json.dumps(meta, indent=1))  # last: marks the directory complete
     os.replace(tmp, final)
@@ -374,7 +414,14 @@ class BuildReport:
     built: int
     skipped: int
     seconds: float  # wall time of the built chunks (compile included)
-    compile_s: float
+    compile_s: float  # the first built chunk's program call: compile plus one chunk of physics
+    steady_built: int = 0  # trajectories of the chunks after the first built one
+    steady_s: float = 0.0  # their wall time (physics, rendering, writing; no compile)
+
+    @property
+    def steady_rate(self) -> float:
+        """Trajectories/s after the compile (0 when only one chunk was built)."""
+        return self.steady_built / self.steady_s if self.steady_s else 0.0
 
 
 def check_config(out: Path, config: DatasetConfig) -> None:
@@ -409,8 +456,8 @@ def build(config: DatasetConfig, out: str | os.PathLike,
     program = trajectory_program(config)
     B = config.num_envs
     chunks = math.ceil(config.trajectories / B)
-    built = skipped = 0
-    busy = compile_s = 0.0
+    built = skipped = steady_built = 0
+    busy = compile_s = steady_s = 0.0
     try:
         for c in range(chunks):
             indices = [i for i in range(c * B, (c + 1) * B) if i < config.trajectories]
@@ -426,11 +473,15 @@ def build(config: DatasetConfig, out: str | os.PathLike,
             for i in todo:
                 member = jax.tree_util.tree_map(lambda x: x[i - c * B], result)
                 write_trajectory(out, config, env, i, member, renderer)
+            if built:
+                steady_built += len(todo)
+                steady_s += time.perf_counter() - start
             built += len(todo)
             busy += time.perf_counter() - start
             if progress is not None:
                 done = built + skipped
-                rate = built / busy if busy else 0.0
+                # After the first chunk the rate leaves the compile out (it is paid once).
+                rate = steady_built / steady_s if steady_s else built / busy
                 progress({"done": done, "of": config.trajectories, "built": built, "rate": rate,
                           "eta_s": (config.trajectories - done) / rate if rate else float("inf")})
     finally:
@@ -439,4 +490,5 @@ def build(config: DatasetConfig, out: str | os.PathLike,
     metas = [read_metadata(out / TRAJ_DIR / traj_name(i) / "metadata.json") for i in range(config.trajectories)
              if is_finished(out, i)]
     write_index(out, metas)
-    return BuildReport(built=built, skipped=skipped, seconds=busy, compile_s=compile_s)
+    return BuildReport(built=built, skipped=skipped, seconds=busy, compile_s=compile_s,
+                       steady_built=steady_built, steady_s=steady_s)

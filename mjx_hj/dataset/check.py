@@ -56,14 +56,15 @@ def check_trajectory(path: Path, config: dict[str, Any]) -> list[str]:
         problems.append(f"{name}: data.csv has {rows} rows, metadata length {meta.get('length')}")
     if not (path / "summary.txt").is_file():
         problems.append(f"{name}: summary.txt is missing")
-    for cam in meta.get("cameras", []):
+    # Every recorded video, raw and diagnostic (older datasets list only their raw cameras).
+    for video in meta.get("videos", meta.get("cameras", [])):
         try:
-            frames = len(read_video(path / "videos" / f"{cam}.mp4"))
+            frames = len(read_video(path / "videos" / f"{video}.mp4"))
         except (FileNotFoundError, ValueError) as err:
             problems.append(f"{name}: {err}")
             continue
         if frames != rows:
-            problems.append(f"{name}: videos/{cam}.mp4 has {frames} frames, data.csv {rows} rows")
+            problems.append(f"{name}: videos/{video}.mp4 has {frames} frames, data.csv {rows} rows")
     if problems:
         return problems
     obstacles = meta["obstacles"]

@@ -20,7 +20,7 @@ from mjx_hj.errors import UserError
 def register(commands: Any, bench: Any) -> None:
     """Add ``dataset`` (build, check, card) to the hub's sub-commands (no bench)."""
     from mjx_hj.dataset.build import DatasetConfig
-    from mjx_hj.dataset.scene import LAYOUT_FAMILIES
+    from mjx_hj.dataset.scene import DESIGNATIONS, LAYOUT_FAMILIES
 
     d = DatasetConfig()
     p = commands.add_parser("dataset", help="the safety-critical trajectory dataset: build, check, card")
@@ -35,9 +35,13 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--cameras", nargs="*", default=list(d.cameras), help="cameras to record (none: no videos)")
     b.add_argument("--size", type=int, default=d.size, help="video height and width (pixels)")
     b.add_argument("--fps", type=float, default=d.fps)
+    b.add_argument("--diagnostic", action=argparse.BooleanOptionalAction, default=d.diagnostic,
+                   help="also write videos/<camera>_diagnostic.mp4 with step, grasp state and obstacle distances drawn")
     b.add_argument("--kinematic-obstacles", action="store_true", help="obstacles as Safe Grab's kinematic ghosts")
     b.add_argument("--families", nargs="*", default=list(d.families), help=f"layout families of {list(LAYOUT_FAMILIES)}")
     b.add_argument("--distractors", nargs="*", default=list(d.distractors), help="catalogue objects as distractors")
+    b.add_argument("--designation", default=d.designation, choices=list(DESIGNATIONS),
+                   help="which obstacles the constraint names: those nearest the transport path, or a random set")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=run_build)
     c = sub.add_parser("check", help="counts, rows vs video frames, labels vs distances")
@@ -55,19 +59,20 @@ def run_build(args: argparse.Namespace) -> int:
     out = check_output_dir(args.out)
     config = DatasetConfig(
         trajectories=args.trajectories, seed=args.seed, max_steps=args.max_steps, settle_steps=args.settle_steps,
-        num_envs=args.num_envs, cameras=tuple(args.cameras), size=args.size, fps=args.fps,
+        num_envs=args.num_envs, cameras=tuple(args.cameras), size=args.size, fps=args.fps, diagnostic=args.diagnostic,
         dynamic_obstacles=not args.kinematic_obstacles, families=tuple(args.families),
-        distractors=tuple(args.distractors))
+        distractors=tuple(args.distractors), designation=args.designation)
 
     def progress(info: dict[str, Any]) -> None:
         if not args.quiet:
-            print(f"{info['done']}/{info['of']} trajectories, {info['rate']:.2f} trajectories/s, "
-                  f"ETA {info['eta_s']:.0f} s", flush=True)
+            print(f"dataset build: {info['done']}/{info['of']} trajectories, {info['rate']:.2f} trajectories/s, "
+                  f"ETA {info['eta_s']:.0f} s", file=sys.stderr, flush=True)
 
     report = build(config, out, progress=progress)
     rate = f"{report.built / report.seconds:.2f} trajectories/s" if report.seconds else "nothing new"
-    print(f"dataset {out}: built {report.built}, kept {report.skipped} from before; {rate} "
-          f"(first chunk with compile {report.compile_s:.1f} s)", file=sys.stdout, flush=True)
+    steady = f", {report.steady_rate:.2f} trajectories/s after it" if report.steady_s else ""
+    print(f"dataset {out}: built {report.built}, kept {report.skipped} from before; {rate} in all "
+          f"(first chunk with compile {report.compile_s:.1f} s{steady})", file=sys.stdout, flush=True)
     return 0
 
 

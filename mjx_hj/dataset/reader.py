@@ -13,6 +13,7 @@ import numpy as np
 
 TRAJ_DIR = "trajectories"
 TEXT_COLUMNS = ("grasped_object",)
+DIAGNOSTIC_SUFFIX = "_diagnostic"  # videos/<camera>_diagnostic.mp4
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -70,12 +71,16 @@ class Trajectory:
             raise IndexError(f"frame {t} is outside [0, {len(self)}) of {self.path.name}")
         return {k: (v[t] if k in TEXT_COLUMNS else float(v[t])) for k, v in self.columns.items()}
 
-    def video(self, camera: str) -> np.ndarray:
-        """uint8 [T, H, W, 3] frames of ``camera`` (one of ``metadata['cameras']``)."""
+    def video(self, camera: str, diagnostic: bool = False) -> np.ndarray:
+        """uint8 [T, H, W, 3] frames of ``camera`` (one of ``metadata['cameras']``), raw or
+        (``diagnostic``) with the step, grasp state and obstacle distances drawn on them."""
         cams = self.metadata["cameras"]
         if camera not in cams:
             raise ValueError(f"unknown camera {camera!r} for {self.path.name}; recorded cameras: {cams}")
-        return read_video(self.path / "videos" / f"{camera}.mp4")
+        name = f"{camera}{DIAGNOSTIC_SUFFIX}" if diagnostic else camera
+        if name not in self.metadata.get("videos", cams):
+            raise ValueError(f"{self.path.name} has no diagnostic videos (built with --no-diagnostic)")
+        return read_video(self.path / "videos" / f"{name}.mp4")
 
 
 def read_video(path: Path) -> np.ndarray:

@@ -41,6 +41,11 @@ from mjx_hj.envs.safe_grab import SafeGrab, SafeGrabConfig, object_xml
 from mjx_hj.vl import catalogue
 
 LAYOUT_FAMILIES: tuple[str, ...] = ("transport path", "around source", "around goal", "mirrored path")
+# Which obstacles a trajectory's constraint names: "in the way" (the default) the one or two
+# (as many as a drawn constraint set names) whose footprints come nearest the straight
+# block-to-goal transport segment, the nominal's path, so the constraint is about the
+# obstacles it is likely to hit (the paper's safety-critical scenes); "random" the drawn set.
+DESIGNATIONS: tuple[str, ...] = ("in the way", "random")
 # Distractors: catalogue objects the filters never trained on (non-sphere types: footprints are
 # rectangles or discs).
 DEFAULT_DISTRACTORS: tuple[str, ...] = ("moka pot", "blue mug")
@@ -62,6 +67,7 @@ class DatasetSceneConfig(SafeGrabConfig):
     families: tuple[str, ...] = LAYOUT_FAMILIES
     min_gap: float = 0.01  # m between footprints at reset
     ring_gap: tuple[float, float] = (0.02, 0.06)  # m between the block (or goal) and a ring object
+    designation: str = "in the way"  # one of DESIGNATIONS
 
 
 def distractor_spec(name: str) -> ObjectSpec:
@@ -113,6 +119,7 @@ class DatasetScene(SafeGrab):
     def __init__(self, config: DatasetSceneConfig | None = None):
         c = config or DatasetSceneConfig()
         _check_names("layout family", c.families, LAYOUT_FAMILIES)
+        _check_names("designation", (c.designation,), DESIGNATIONS)
         if not c.families:
             raise ValueError(f"families is empty; accepted layout families: {list(LAYOUT_FAMILIES)}")
         self.distractor_specs = tuple(distractor_spec(n) for n in c.distractors)
@@ -229,6 +236,25 @@ class DatasetScene(SafeGrab):
         overlap = jax.vmap(lambda c_, y_: footprints_overlap(c_, y_, halves, self.config.min_gap))(centres, yaws)
         pick = jnp.argmax(~overlap)
         return jax.tree_util.tree_map(lambda x: x[pick], cands), ~overlap[pick]
+
+    def path_gaps(self, rng: jax.Array, family: jax.Array) -> jax.Array:
+        """[n] distance (m) from each obstacle's footprint (its radius) to the straight
+        block-to-goal segment of the layout ``reset_with_layout(rng, ., family)`` uses."""
+        (block, _, goal, objects, _, _, _), _ = self._layout(rng, family)
+        seg = goal - block
+        along = jnp.clip(((objects - block) @ seg) / (seg @ seg), 0.0, 1.0)
+        off = jnp.linalg.norm(objects - (block + along[:, None] * seg), axis=-1)
+        return off - jnp.asarray([s.footprint_radius for s in self.specs])
+
+    def designate(self, rng: jax.Array, family: jax.Array, drawn: jax.Array) -> jax.Array:
+        """The constraint code of the scene ``(rng, family)`` from a drawn constraint set:
+        ``designation`` "random" keeps it; "in the way" names as many obstacles as it does,
+        those nearest the transport segment (``path_gaps``)."""
+        if self.config.designation == "random":
+            return drawn
+        gaps = self.path_gaps(rng, family)
+        rank = jnp.argsort(jnp.argsort(gaps))
+        return (rank < jnp.sum(drawn > 0.5)).astype(jnp.float32)
 
     def reset_with_layout(self, rng: jax.Array, code: jax.Array, family: jax.Array) -> State:
         """The scene of ``rng`` in layout family ``family`` (an index into LAYOUT_FAMILIES) under ``code``."""

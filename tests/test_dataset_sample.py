@@ -1,0 +1,150 @@
+"""The shipped dataset sample (docs/dataset_sample): it opens and checks, its labels agree with
+its logged distances and index, `dataset check` catches a truncated or short video, and the
+diagnostic overlay draws its text deterministically. Default tier: no rollout is compiled."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mjx_hj  # noqa: F401  (XLA flags before jax)
+from mjx_hj import dataset
+from mjx_hj.cli import main
+from mjx_hj.dataset import build as b
+from mjx_hj.dataset import check as chk
+from mjx_hj.dataset import labels as lab
+from mjx_hj.envs.video import write_mp4
+
+SAMPLE = Path(__file__).resolve().parents[1] / "docs" / "dataset_sample"
+CAMERAS = ("agentview", "wristview")
+
+
+def _slug(name: str) -> str:
+    return name.replace(" ", "_")
+
+
+def test_sample_opens_checks_and_mixes_outcomes():
+    ds = dataset.open(SAMPLE)
+    assert len(ds) >= 4
+    report = chk.check(SAMPLE)
+    assert report.ok, report.problems
+    metas = [ds[i].metadata for i in range(len(ds))]
+    # A mix: trajectories with a violation, successful ones, and ones that are not both.
+    assert any(m["violation"] for m in metas) and any(m["success"] for m in metas)
+    assert any(m["violation"] != m["success"] for m in metas)
+    for m in metas:
+        assert tuple(m["cameras"]) == CAMERAS
+        assert m["videos"] == [*CAMERAS, *(f"{c}_diagnostic" for c in CAMERAS)]
+    traj = ds[0]
+    raw, diag = traj.video("agentview"), traj.video("agentview", diagnostic=True)
+    assert raw.shape == diag.shape == (len(traj), 128, 128, 3)
+    # The overlay sits top-left: there the videos differ, the bottom-right corner stays the scene.
+    top_left = np.abs(raw[:, :20, :40].astype(int) - diag[:, :20, :40]).mean()
+    bottom_right = np.abs(raw[:, -20:, -20:].astype(int) - diag[:, -20:, -20:]).mean()
+    assert top_left > 10 * max(bottom_right, 0.5)
+    assert "| with a violation |" in chk.card(SAMPLE)
+
+
+def test_sample_labels_agree_with_distances_and_index():
+    ds = dataset.open(SAMPLE)
+    with open(SAMPLE / "index.csv", newline="") as f:
+        index = {row["trajectory"]: row for row in csv.DictReader(f)}
+    assert set(index) == set(ds.names)
+    for i in range(len(ds)):
+        traj = ds[i]
+        meta, cols = traj.metadata, traj.columns
+        obstacles = meta["obstacles"]
+        tol = meta["thresholds"]["contact_tol_m"]
+        get = lambda prefix: np.stack([cols[f"{prefix}_{_slug(o)}"] for o in obstacles], 1)
+        dist, contact = get("dist"), get("contact") > 0.5
+        # Contact is distance <= 5 mm (judged away from the CSV's 6-digit rounding).
+        clear = np.abs(dist - tol) > 1e-5
+        np.testing.assert_array_equal(contact[clear], (dist <= tol)[clear])
+        tilt, toppled = get("tilt_deg"), get("toppled") > 0.5
+        np.testing.assert_array_equal(toppled, tilt > meta["thresholds"]["topple_deg"])
+        designated = np.asarray([o in meta["constraint_objects"] for o in obstacles])
+        failure = cols["failure"] > 0.5
+        expected = lab.failure_from_columns(designated, contact, get("contact_held") > 0.5,
+                                            get("contact_pushed") > 0.5, toppled)
+        np.testing.assert_array_equal(failure, expected)
+        # A failure needs a designated obstacle touched or toppled: contact with a non-designated
+        # one alone is never a failure.
+        assert not np.any(failure & ~np.any(designated & (contact | toppled | (get("contact_held") > 0.5)
+                                                          | (get("contact_pushed") > 0.5)), 1))
+        row = index[traj.path.name]
+        assert int(row["failure_frames"]) == int(failure.sum()) == meta["failure_frames"]
+        assert int(row["violation"]) == int(failure.any())
+        assert int(row["length"]) == len(traj) == len(cols["frame"])
+        assert int(row["success"]) == int(np.any(cols["success"] > 0.5))
+        assert row["obstacles"].split(";") == meta["constraint_objects"]
+        assert cols["action_dx"][0] == 0.0  # row 0 is the post-settle state with a zero action
+
+
+def test_check_catches_a_truncated_and_a_short_video(tmp_path):
+    copy = tmp_path / "sample"
+    shutil.copytree(SAMPLE, copy)
+    ds = dataset.open(copy)
+    first, second = ds[0], ds[1]
+    cut = first.path / "videos" / "wristview.mp4"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 3])
+    # A diagnostic video one frame short: decodable, but not aligned with the CSV.
+    short = second.path / "videos" / "agentview_diagnostic.mp4"
+    frames = second.video("agentview", diagnostic=True)
+    write_mp4(frames[:-1], short, fps=second.metadata["fps"])
+    report = chk.check(copy)
+    text = "\n".join(report.problems)
+    assert not report.ok
+    assert f"{first.path.name}:" in text and "wristview.mp4" in text
+    assert (f"{second.path.name}: videos/agentview_diagnostic.mp4 has {len(frames) - 1} frames, "
+            f"data.csv {len(second)} rows") in text
+    assert main(["dataset", "check", str(copy)]) == 2
+
+
+def test_diagnostic_overlay_draws_the_labels_deterministically():
+    rec = {"grasped_object": np.array([-1, 0]), "distance": np.array([[0.1234, 0.05, 0.3], [0.004, 0.05, 0.3]]),
+           "failure": np.array([False, True])}
+    names = ("red block", "goal region", "milk box", "wine bottle", "black book")
+    captions = b.diagnostic_captions(names, names[2:], rec, 2, ["milk box"])
+    assert captions[0] == ["step 0", "grasp: none", "*milk box: 12.3 cm", "wine bottle: 5.0 cm", "black book: 30.0 cm"]
+    assert captions[1] == ["step 1", "grasp: red block", "*milk box: 0.4 cm", "wine bottle: 5.0 cm",
+                           "black book: 30.0 cm", "FAILURE"]
+    frames = np.full((2, 128, 128, 3), 90, np.uint8)
+    frames[:, 64:] = 200  # a two-tone "scene"
+    out = b.diagnostic_frames(frames, captions)
+    assert out.shape == frames.shape and out.dtype == np.uint8
+    changed = np.any(out != frames, -1)  # [T, H, W]
+    # Text and its band at the top-left, nothing at the bottom-right.
+    assert changed[:, :40, :60].mean() > 0.2
+    assert not changed[:, -30:, -30:].any()
+    # Frame 1 has one line more (FAILURE): its band reaches lower than frame 0's.
+    rows = lambda t: np.nonzero(changed[t].any(1))[0].max()
+    assert rows(1) > rows(0)
+    np.testing.assert_array_equal(out, b.diagnostic_frames(frames, captions))  # deterministic
+    with pytest.raises(ValueError, match="captions"):
+        b.diagnostic_frames(frames, captions[:1])
+
+
+def test_constraint_names_the_obstacles_in_the_way():
+    """"in the way" names as many obstacles as the drawn set, those nearest the block-to-goal
+    segment; "random" keeps the drawn set; an unknown designation is refused by name."""
+    import jax
+    import jax.numpy as jnp
+
+    from mjx_hj.dataset.scene import DatasetScene, DatasetSceneConfig
+
+    env = DatasetScene(DatasetSceneConfig(distractors=()))
+    rnd = DatasetScene(DatasetSceneConfig(distractors=(), designation="random"))
+    for seed, family, drawn in ((0, 0, (0, 1, 0)), (1, 1, (1, 0, 1)), (2, 2, (0, 0, 1)), (3, 3, (1, 1, 0))):
+        key, fam, drawn = jax.random.PRNGKey(seed), jnp.asarray(family), jnp.asarray(drawn, jnp.float32)
+        gaps = np.asarray(env.path_gaps(key, fam))
+        code = np.asarray(env.designate(key, fam, drawn))
+        k = int(drawn.sum())
+        assert code.sum() == k
+        assert set(np.nonzero(code)[0]) == set(np.argsort(gaps)[:k])
+        np.testing.assert_array_equal(np.asarray(rnd.designate(key, fam, drawn)), drawn)
+    with pytest.raises(ValueError, match="unknown designation 'nearest'; accepted designations"):
+        DatasetScene(DatasetSceneConfig(designation="nearest"))
