@@ -153,3 +153,46 @@ def test_open_rejects_corrupt_metadata(built, tmp_path):
     with pytest.raises(ValueError, match="metadata.json is not valid JSON"):
         ds[1]
     assert json.loads((copy / "dataset.json").read_text())["trajectories"] == 3
+
+
+KILL_SCRIPT = """
+import os, signal, sys
+import mjx_hj
+from mjx_hj.dataset import build as b
+
+config = b.DatasetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in %(config)r.items()})
+write = b._write_text
+
+def write_then_die(path, text):
+    # The crash: SIGKILL halfway through writing trajectory 1 (its CSV is written, the rest not).
+    write(path, text)
+    if path.parent.name == ".tmp-traj_000001" and path.name == "data.csv":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+b._write_text = write_then_die
+b.build(config, sys.argv[1])
+"""
+
+
+def test_killed_build_resumes_to_the_same_dataset(built, tmp_path):
+    """A build killed (SIGKILL) while writing a trajectory keeps the finished ones, leaves no
+    half trajectory visible, and a rerun finishes it to the uninterrupted build, file for file."""
+    import subprocess
+    import sys
+
+    out, _ = built
+    killed = tmp_path / "killed"
+    proc = subprocess.run([sys.executable, "-c", KILL_SCRIPT % {"config": CONFIG.as_json()}, str(killed)],
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    traj = killed / "trajectories"
+    assert (traj / "traj_000000" / "metadata.json").is_file()
+    assert not (traj / "traj_000001").exists() and (traj / ".tmp-traj_000001" / "data.csv").is_file()
+    assert not chk.check(killed).ok  # unfinished: check says so
+    report = b.build(CONFIG, killed)  # same program as the fixture's: no new compile
+    assert (report.built, report.skipped) == (2, 1)
+    assert not (traj / ".tmp-traj_000001").exists()
+    for i in range(3):
+        for name in ("data.csv", "metadata.json", "summary.txt"):
+            assert (traj / b.traj_name(i) / name).read_bytes() == (out / "trajectories" / b.traj_name(i) / name).read_bytes()
+    assert chk.check(killed).ok

@@ -1,6 +1,6 @@
-"""The shipped dataset sample (docs/dataset_sample): it opens and checks, its labels agree with
-its logged distances and index, `dataset check` catches a truncated or short video, and the
-diagnostic overlay draws its text deterministically. Default tier: no rollout is compiled."""
+"""The dataset room's default tier (no rollout is compiled): the shipped sample (docs/dataset_sample)
+opens and checks, its labels agree with its logged distances and index, `dataset check` catches a
+truncated or short video; the diagnostic overlay, the "in the way" designation, old settings."""
 
 from __future__ import annotations
 
@@ -148,3 +148,16 @@ def test_constraint_names_the_obstacles_in_the_way():
         np.testing.assert_array_equal(np.asarray(rnd.designate(key, fam, drawn)), drawn)
     with pytest.raises(ValueError, match="unknown designation 'nearest'; accepted designations"):
         DatasetScene(DatasetSceneConfig(designation="nearest"))
+
+
+def test_settings_of_an_older_build_are_refused_not_defaulted():
+    """A dataset.json without today's fields (an older build) is refused rather than resumed
+    under today's defaults (which would mix two designations or noise ranges in one dataset)."""
+    import json
+
+    raw = json.loads((SAMPLE / "dataset.json").read_text())
+    raw.pop("format_version")
+    assert b.DatasetConfig.from_json(raw).designation == "in the way"
+    del raw["designation"], raw["diagnostic"]
+    with pytest.raises(ValueError, match=r"lacks fields \['designation', 'diagnostic'\]"):
+        b.DatasetConfig.from_json(raw)

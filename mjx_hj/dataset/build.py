@@ -1,6 +1,7 @@
 """Builds the safety-critical trajectory dataset: batched MJX rollouts of the perturbed scripted nominal, written per trajectory (resumable).
 
-One trajectory: reset (a layout family, one or two designated obstacles), ``settle_steps``
+One trajectory: reset (a layout family, one or two designated obstacles: by default those in the
+nominal's way, ``DatasetScene.designate``), ``settle_steps``
 steps with the gripper open and no motion, then at most ``max_steps`` control steps of Safe
 Grab's scripted pick-and-place with per-trajectory perturbations (Gaussian action noise,
 approach hover height, transport height, speed), which ignores the constraint; the episode ends
@@ -12,6 +13,7 @@ Layout of ``DIR``::
     dataset.json                 the build config (a rerun must match it; ``trajectories`` may grow)
     index.csv                    one row per trajectory (task, obstacles, violation, success, length)
     trajectories/traj_000000/    data.csv, metadata.json, summary.txt, videos/<camera>.mp4
+                                 (and videos/<camera>_diagnostic.mp4: step, grasp, distances drawn)
 
 Trajectory i depends only on ``(config, i)``: its key is ``fold_in(PRNGKey(seed), i)`` and its
 chunk is always ``[i // num_envs * num_envs, ... + num_envs)`` (padded past the end), so a
@@ -51,7 +53,6 @@ INSTRUCTION = "put the red block in the goal region"
 GOAL = "(In red_block goal_region)"
 TRAJ_DIR = "trajectories"
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "grip")
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,6 +113,10 @@ class DatasetConfig:
         unknown = sorted(set(data) - fields)
         if unknown:
             raise ValueError(f"dataset.json has unknown fields {unknown}; accepted: {sorted(fields)}")
+        missing = sorted(fields - set(data))
+        if missing:  # an older build: its defaults for these may differ from today's
+            raise ValueError(f"dataset.json lacks fields {missing} (built by an older mjx-hj); "
+                             "rebuild it in another --out")
         return DatasetConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()})
 
 

@@ -2,7 +2,7 @@
 
 It is :class:`mjx_hj.envs.safe_grab.SafeGrab` (same robot, red task block, green goal region as
 the receptacle, the three obstacles milk box, wine bottle and black book, the same scripted
-nominal, step, grasp latch and failure margin), with three changes for the trajectory dataset:
+nominal, step, grasp latch and failure margin), with these changes for the trajectory dataset:
 
 - **layout families** (the paper's "spatial variants": placement regions, resampled at every
   reset): ``transport path`` (Safe Grab's: obstacles on the straight block-to-goal corridor),
@@ -11,6 +11,8 @@ nominal, step, grasp latch and failure margin), with three changes for the traje
   drawn per reset and the first whose footprints (oriented rectangles, a cylinder as its square)
   keep ``min_gap`` apart is used (candidate 0 when none does), so physical objects never start
   interpenetrating;
+- **designation** (``designate``): the constraint names as many obstacles as a drawn constraint
+  set does, by default those nearest the block-to-goal segment (``DESIGNATIONS``);
 - **distractors**: unseen objects of the encoder's catalogue (``mjx_hj.vl.catalogue``: e.g. a
   moka pot, a blue mug), kinematic and collision-free (mocap ghosts), placed anywhere on the
   table (cheap: they add no contact pairs);
