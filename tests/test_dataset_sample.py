@@ -28,6 +28,8 @@ def _slug(name: str) -> str:
 
 
 def test_sample_opens_checks_and_mixes_outcomes():
+    total = sum(f.stat().st_size for f in SAMPLE.rglob("*") if f.is_file())
+    assert total < 20 * 2**20, f"the sample is {total / 2**20:.1f} MB, over the issue's 20 MB"
     ds = dataset.open(SAMPLE)
     assert len(ds) >= 4
     report = chk.check(SAMPLE)
