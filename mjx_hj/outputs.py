@@ -3,7 +3,8 @@
 ``check_output_dir`` refuses an empty path, a path that is a file, and a location this
 process cannot write, naming the option. ``output_dir`` creates the directory for a command
 and removes what it created (if still empty) when the command fails, so failing commands
-leave no empty directories behind.
+leave no empty directories behind. ``atomic_path`` / ``write_text_atomic``: the one way a file
+is written so that an interrupted write never leaves a half file under the real name.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -96,3 +98,29 @@ def file_sha256(path: str | os.PathLike) -> str:
     digest = hashlib.sha256()
     hash_file_into(digest, path)
     return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary sibling of ``path`` to write; renamed onto ``path`` when the block ends
+    without error, removed when it fails, so readers see the old file or the whole new one.
+
+    The temporary name is unique per process and thread (concurrent writers of one path,
+    e.g. the VLM answer cache's worker threads, never share it)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through :func:`atomic_path`, flushed to disk before the rename."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())

@@ -37,7 +37,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import struct
 
-from mjx_hj import validation
+from mjx_hj import outputs, validation
 from mjx_hj.errors import drop_failed_reads, one_line, storage_error
 from mjx_hj.hj import OBJECTIVES
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
@@ -329,10 +329,7 @@ class TrainedFilter:
 
 
 def _write(path: str, text: str) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    outputs.write_text_atomic(path, text)
 
 
 def abstract_params(spec: FilterSpec) -> dict[str, Any]:

@@ -31,6 +31,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from mjx_hj.errors import drop_failed_reads, storage_error
+from mjx_hj import outputs
 from mjx_hj.outputs import remove_empty_tree
 
 # Fields that do not change the computation: they may differ on resume.
@@ -239,7 +240,4 @@ class RunCheckpoints:
             "vocabulary.json": self.meta["vocabulary"],
         }
         for name, content in files.items():
-            path = os.path.join(self.out_dir, name)
-            with open(path + ".tmp", "w") as f:
-                json.dump(content, f, indent=1, sort_keys=True)
-            os.replace(path + ".tmp", path)
+            outputs.write_text_atomic(os.path.join(self.out_dir, name), json.dumps(content, indent=1, sort_keys=True))

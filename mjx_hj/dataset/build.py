@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjx_hj import validation
+from mjx_hj import outputs, validation
 from mjx_hj.dataset import labels as lab
 from mjx_hj.dataset.reader import DIAGNOSTIC_SUFFIX
 from mjx_hj.dataset.scene import DEFAULT_DISTRACTORS, LAYOUT_FAMILIES, RECEPTACLE, TASK_OBJECT, DatasetScene, DatasetSceneConfig
@@ -402,9 +402,7 @@ def write_index(out: Path, metas: list[dict[str, Any]]) -> None:
         w.writerow([traj_name(m["index"]), m["layout_family"], m["task"], ";".join(m["constraint_objects"]),
                     m["constraint"], int(m["violation"]), int(m["success"]), m["length"], m["failure_frames"],
                     int(m["blown_up"])])
-    tmp = out / ".index.csv.tmp"
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, out / "index.csv")
+    outputs.write_text_atomic(out / "index.csv", buf.getvalue())
 
 
 def read_metadata(path: Path) -> dict[str, Any]:
@@ -442,9 +440,7 @@ def check_config(out: Path, config: DatasetConfig) -> None:
                     and k != "trajectories"}
             raise ValueError(f"{out} holds a dataset built with other settings {diff} (old, new); "
                              "use another --out or the same settings")
-    tmp = out / ".dataset.json.tmp"
-    tmp.write_text(json.dumps({"format_version": FORMAT_VERSION, **config.as_json()}, indent=1))
-    os.replace(tmp, path)
+    outputs.write_text_atomic(path, json.dumps({"format_version": FORMAT_VERSION, **config.as_json()}, indent=1))
 
 
 def build(config: DatasetConfig, out: str | os.PathLike,

@@ -311,12 +311,7 @@ def shard_name(index: int) -> str:
 
 
 def _write_json_atomic(path: Path, value: Any) -> None:
-    tmp = path.with_name(path.name + TMP_SUFFIX)
-    with open(tmp, "w") as f:
-        json.dump(value, f, indent=1, sort_keys=True)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    outputs.write_text_atomic(path, json.dumps(value, indent=1, sort_keys=True))
 
 
 def verify_shard(directory: Path) -> str | None:

@@ -19,10 +19,10 @@ against the live MiniLM.
 from __future__ import annotations
 
 import itertools
-import os
 
 import numpy as np
 
+from mjx_hj import outputs
 from mjx_hj.constraints import SHAPES, VOCABULARIES, Constraint
 
 TEXT_STATES_FILE = "text_states.npz"
@@ -72,7 +72,6 @@ class TextStates:
 def write_text_states(path: str, texts: tuple[str, ...], states_of, minilm_sha256: str) -> None:
     """Write ``states_of(text)`` (float32 ``[n, 384]``) of every text to ``path`` (atomically)."""
     states = [np.asarray(states_of(t), np.float32) for t in texts]
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, texts=np.asarray(texts), lengths=np.asarray([len(s) for s in states], np.int64),
-             states=np.concatenate(states), minilm_sha256=np.asarray(minilm_sha256))
-    os.replace(tmp, path)
+    with outputs.atomic_path(path) as tmp, open(tmp, "wb") as f:  # a file object: savez adds no suffix
+        np.savez(f, texts=np.asarray(texts), lengths=np.asarray([len(s) for s in states], np.int64),
+                 states=np.concatenate(states), minilm_sha256=np.asarray(minilm_sha256))

@@ -17,6 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from mjx_hj import outputs
 from mjx_hj.errors import UserError
 
 BACKENDS: tuple[str, ...] = ("openai", "oracle")
@@ -89,9 +90,8 @@ class ResponseCache:
     def put(self, key: str, model: str, response: str) -> None:
         path = self._path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}.{threading.get_ident()}")
-        tmp.write_text(json.dumps({"key": key, "model": model, "response": response}))
-        os.replace(tmp, path)  # atomic: an interrupted write leaves no half entry
+        # atomic: an interrupted write leaves no half entry
+        outputs.write_text_atomic(path, json.dumps({"key": key, "model": model, "response": response}))
 
 
 class OpenAIJudge:
