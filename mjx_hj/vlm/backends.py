@@ -1,4 +1,4 @@
-"""Judges that answer evaluation prompts: the protocol, an OpenAI-compatible chat-completions client (stdlib HTTP, cache, backoff) and the privileged-label oracle."""
+"""Judges that answer evaluation prompts: the protocol, an OpenAI-compatible chat-completions client (stdlib HTTP, cache, backoff), the privileged-label oracle and (``classifier.py``) the learned classifier."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from mjx_hj.errors import UserError
 
-BACKENDS: tuple[str, ...] = ("openai", "oracle")
+BACKENDS: tuple[str, ...] = ("openai", "oracle", "classifier")
 RETRY_STATUS = (429, 500, 502, 503, 504)
 
 
@@ -218,10 +218,17 @@ class OracleJudge:
 
 
 def make_judge(backend: str, **options: Any) -> Any:
-    """The judge ``backend`` names (:data:`BACKENDS`); openai takes :class:`OpenAIJudge`'s options."""
+    """The judge ``backend`` names (:data:`BACKENDS`); openai takes :class:`OpenAIJudge`'s options,
+    classifier ``directory`` and ``allow_trained`` (:class:`mjx_hj.vlm.classifier.ClassifierJudge`)."""
     check_backend(backend)
     if backend == "oracle":
         return OracleJudge()
+    if backend == "classifier":
+        from mjx_hj.vlm.classifier import ClassifierJudge
+
+        if not options.get("directory"):
+            raise ValueError("the classifier backend needs --classifier DIR (made by mjx-hj vlm-train-classifier)")
+        return ClassifierJudge(options["directory"], allow_trained=bool(options.get("allow_trained")))
     if not options.get("base_url") or not options.get("model"):
         raise ValueError("the openai backend needs --base-url and --model")
     return OpenAIJudge(**options)

@@ -233,7 +233,9 @@ def query(item: Item, judge: Any, images: list[np.ndarray], prompt_dir: str | Pa
     """One result row: the judge's answer parsed, with one retry (the strict-JSON reminder added)
     when the first answer does not parse; a judge that cannot answer leaves ``error`` set."""
     prompt = item.prompt(prompt_dir)
-    ask = (lambda p: judge.answer_item(item, p, images)) if getattr(judge, "privileged", False) \
+    # Judges that answer from the item's frames (the oracle's labels, the classifier's latents)
+    # have answer_item; VLMs see only the prompt and the images.
+    ask = (lambda p: judge.answer_item(item, p, images)) if hasattr(judge, "answer_item") \
         else (lambda p: judge.answer(p, images))
     row: dict[str, Any] = {"id": item.id, "frames": [list(f) for f in item.frames], "truth": item.truth,
                            "answer": None, "raw": [], "retried": False, "parse_failure": False, "error": None,
@@ -268,22 +270,42 @@ def evaluate(items: list[Item], judge: Any, images: Callable[[Item], list[np.nda
         return list(pool.map(run, items))
 
 
+def restrict(records: list[dict[str, Any]], ds: Any, trajectories: list[str] | None) -> list[dict[str, Any]]:
+    """The records of the named trajectories only (None: all); an unknown name is an error."""
+    if trajectories is None:
+        return records
+    unknown = sorted(set(trajectories) - set(ds.names))
+    if unknown:
+        raise ValueError(f"trajectories {unknown} are not in {ds.path}; it holds {ds.names}")
+    keep = {ds.names.index(n) for n in trajectories}
+    return [r for r in records if r["traj"] in keep]
+
+
 def run_eval(dataset_dir: str | Path, technique: str, judge: Any, out: str | Path, seed: int = 0,
              n: int | None = None, n_fail: int = 250, n_nonfail: int = 250, concurrency: int = 4,
-             views: tuple[str, str] = DEFAULT_VIEWS, prompt_dir: str | Path | None = None) -> dict[str, Any]:
-    """Sample ``technique``'s set from the dataset, ask ``judge``, score, write ``out/results.json``; returns it."""
+             views: tuple[str, str] = DEFAULT_VIEWS, prompt_dir: str | Path | None = None,
+             trajectories: list[str] | None = None) -> dict[str, Any]:
+    """Sample ``technique``'s set from the dataset (from ``trajectories`` only if named, else from
+    those the judge's ``eval_trajectories(ds)`` allows, else all), let the judge ``prepare(ds, items)``
+    if it has that, ask it, score, write ``out/results.json``; returns it."""
     import mjx_hj.dataset
     from mjx_hj.outputs import output_dir
 
     check_technique(technique)
     ds = mjx_hj.dataset.open(dataset_dir)
-    items = sample(technique, frame_records(ds), seed=seed, n=n, n_fail=n_fail, n_nonfail=n_nonfail)
+    if trajectories is None and hasattr(judge, "eval_trajectories"):
+        trajectories = judge.eval_trajectories(ds)  # a learned judge: its unseen trajectories
+    records = restrict(frame_records(ds), ds, trajectories)
+    items = sample(technique, records, seed=seed, n=n, n_fail=n_fail, n_nonfail=n_nonfail)
+    if hasattr(judge, "prepare"):
+        judge.prepare(ds, items)
     with output_dir(out) as directory:
         rows = evaluate(items, judge, DatasetImages(ds, views), concurrency, prompt_dir)
         result = write_results(directory, technique, judge, rows,
                                {"dataset": str(dataset_dir), "seed": seed, "n": n, "n_fail": n_fail,
                                 "n_nonfail": n_nonfail, "views": list(views),
-                                "prompts": str(prompt_dir) if prompt_dir else "shipped"})
+                                "prompts": str(prompt_dir) if prompt_dir else "shipped",
+                                "trajectories": trajectories if trajectories is not None else "all"})
     return result
 
 
