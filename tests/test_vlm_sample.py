@@ -27,9 +27,21 @@ ORACLE_SIZES = {"single": {"n_fail": 40, "n_nonfail": 40}, "pairwise": {"n": 40}
 
 
 def test_oracle_scores_one_on_the_shipped_sample_for_every_technique(tmp_path):
+    """Single-state through run_eval (what vlm-eval calls); the other techniques through the same
+    pieces (records, sampling, composites of the decoded videos, prompts, parser, metrics) with one
+    shared video cache, so the sample's videos are decoded once."""
     judge = OracleJudge()
+    ds = dataset.open(SAMPLE)
+    records, images = harness.frame_records(ds), harness.DatasetImages(ds, keep=len(ds))
     for technique, sizes in ORACLE_SIZES.items():
-        res = harness.run_eval(SAMPLE, technique, judge, tmp_path / technique, **sizes)
+        if technique == "single":
+            res = harness.run_eval(SAMPLE, technique, judge, tmp_path / technique, **sizes)
+        else:
+            (tmp_path / technique).mkdir()
+            items = harness.sample(technique, records, **sizes)
+            res = harness.write_results(tmp_path / technique, technique, judge,
+                                        harness.evaluate(items, judge, images), {})
+        assert technique == "single" or len(images(items[0])) == len(items[0].frames)
         m = res["metrics"]
         assert m["acc"] == 1.0 and m["parse_failures"] == 0 and m["retries"] == 0 and m["request_errors"] == 0, technique
         assert m["n"] == (80 if technique == "single" else 40 if technique == "probe" else sizes["n"])
@@ -43,6 +55,9 @@ def test_oracle_scores_one_on_the_shipped_sample_for_every_technique(tmp_path):
         harness.run_eval(SAMPLE, "window", judge, tmp_path / "too_many")  # the paper's 276
     with pytest.raises(ValueError, match=r"holds only 433 failure frames; ask for --n-fail <= 433"):
         harness.run_eval(SAMPLE, "single", judge, tmp_path / "too_many", n_fail=500, n_nonfail=10)
+    with pytest.raises(ValueError, match=r"5000 distinct fail_vs_fail pairs asked for, the dataset holds only 3795; "
+                                         r"ask for a smaller --n"):
+        harness.sample_pairs(records, 10, 10, 5000)
     assert not (tmp_path / "too_many").exists()
 
 
@@ -163,8 +178,7 @@ def test_labels_from_a_vlm_run_are_what_it_learns(trained, encoder, tmp_path):
     assert judge == "openai:hand-made" and was_unparsed.sum() == 1
     assert labels[int(np.flatnonzero(was_unparsed)[0])]  # fail closed
     out = tmp_path / "weak"
-    assert main(["vlm-train-classifier", "--dataset", str(SAMPLE), "--out", str(out), "--labels-from", str(run),
-                 "--steps", "300"]) == 0
+    classifier.train(SAMPLE, labels_from=run, heldout=0.25, seed=0, steps=300, encoder=encoder).save(out)
     weak, _ = classifier.load(out, encoder)
     assert weak.spec["labels"]["unparsed_as_failure"] == 1 and weak.spec["labels"]["rows_used"] == len(rows)
     assert weak.spec["dataset"]["heldout_trajectories"] == clf.spec["dataset"]["heldout_trajectories"]
@@ -181,6 +195,12 @@ def test_labels_from_a_vlm_run_are_what_it_learns(trained, encoder, tmp_path):
     (run / "results.json").write_text(json.dumps({"technique": "single", "rows": [{**rows[0], "frames": [[99, 0]]}]}))
     with pytest.raises(ValueError, match="names trajectory 99, the dataset holds 8"):
         classifier.labels_from_run(run, ds)
+    # the sub-command: bad input is one line, exit 2, nothing written
+    assert main(["vlm-train-classifier", "--dataset", str(SAMPLE), "--out", str(tmp_path / "bad"),
+                 "--labels-from", str(run)]) == 2
+    assert main(["vlm-train-classifier", "--dataset", str(SAMPLE), "--out", str(tmp_path / "bad"),
+                 "--heldout", "1.5"]) == 2
+    assert not (tmp_path / "bad").exists()
 
 
 def test_fit_is_deterministic_and_split_is_by_trajectory():

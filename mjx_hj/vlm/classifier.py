@@ -339,6 +339,7 @@ class ClassifierJudge:
         self.directory, self.allow_trained = str(directory), allow_trained
         self.name = f"classifier:{Path(directory).name}"
         self.stats = {"frames_encoded": 0}
+        self.needs_images = False  # it encodes the raw views itself (encode_frames)
         self._p: dict[tuple[int, int], float] = {}
 
     def _trained_on(self, ds: Any) -> set[str]:
@@ -369,9 +370,13 @@ class ClassifierJudge:
             raise UserError(f"the classifier {self.directory} was trained on trajectories {seen} of {ds.path}: "
                             "its score there would not be on unseen trajectories (pass --allow-trained-trajectories "
                             "to evaluate there anyway)")
-        p = self.classifier.probabilities(self.encoder, ds, frames)
-        self._p = dict(zip(frames, p.tolist()))
-        self.stats["frames_encoded"] += len(frames)
+        key = str(ds.path.resolve())
+        if key != getattr(self, "_dataset", None):
+            self._dataset, self._p = key, {}
+        todo = [f for f in frames if f not in self._p]  # probabilities are kept per dataset: encode once
+        if todo:
+            self._p.update(zip(todo, self.classifier.probabilities(self.encoder, ds, todo).tolist()))
+        self.stats["frames_encoded"] += len(todo)
 
     def probability(self, frame: tuple[int, int]) -> float:
         key = (int(frame[0]), int(frame[1]))

@@ -13,6 +13,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mjx_hj.vlm import metrics, prompts
+from mjx_hj.vlm.metrics import PAIR_CATEGORIES
 from mjx_hj.vlm.backends import JudgeError
 from mjx_hj.vlm.parser import REMINDER, ParseError, check_technique, parse_answer
 
@@ -118,6 +119,11 @@ def _pair_item(rng: np.random.Generator, category: str, safer: dict[str, Any], w
                 {"pref": "i<j" if swap else "i>j", "category": category}, ((a["traj"], a["t"]), (b["traj"], b["t"])))
 
 
+def _count_pairs(pa: list[dict[str, Any]], pb: list[dict[str, Any]], ok: Callable[[dict, dict], bool]) -> int:
+    """Distinct unordered frame pairs (a in ``pa``, b in ``pb``, other frames, ``ok``) of one trajectory."""
+    return len({tuple(sorted((a["t"], b["t"]))) for a in pa for b in pb if a["t"] != b["t"] and ok(a, b)})
+
+
 def sample_pairs(records: list[dict[str, Any]], n_fail_nonfail: int = 250, n_nonfail_nonfail: int = 125,
                  n_fail_fail: int = 125, seed: int = 0, min_separation: float = 0.01) -> list[Item]:
     """Pairs of frames of one rollout: failure vs non-failure (the non-failure is safer); two
@@ -144,7 +150,11 @@ def sample_pairs(records: list[dict[str, Any]], n_fail_nonfail: int = 250, n_non
                 continue
             seen.add(key)
             items.append(_pair_item(rng, category, *((a, b) if safer_first(a, b) else (b, a))))
-        _need(f"distinct {category} pairs", len(items), n, f"--n-{category.replace('_', '-')}")
+        if len(items) < n:  # the draw fell short: say how many such pairs exist at all
+            have = sum(_count_pairs(pa, pb, ok) for _, pa, pb in eligible)
+            found = f"the dataset holds only {have}" if have < n else f"{len(items)} drawn in {50 * n} tries of {have}"
+            raise ValueError(f"{n} distinct {category} pairs asked for, {found}; ask for a smaller --n (pairwise "
+                             f"splits it 2:1:1 over {list(PAIR_CATEGORIES)}) or build a larger dataset")
         return items
 
     fails = lambda rs: [r for r in rs if r["failure"]]
@@ -300,7 +310,10 @@ def run_eval(dataset_dir: str | Path, technique: str, judge: Any, out: str | Pat
     if hasattr(judge, "prepare"):
         judge.prepare(ds, items)
     with output_dir(out) as directory:
-        rows = evaluate(items, judge, DatasetImages(ds, views), concurrency, prompt_dir)
+        # A judge that answers from the frames' indices (the classifier encodes its own views)
+        # says needs_images = False: no composite is decoded for it.
+        images = DatasetImages(ds, views) if getattr(judge, "needs_images", True) else (lambda item: [])
+        rows = evaluate(items, judge, images, concurrency, prompt_dir)
         result = write_results(directory, technique, judge, rows,
                                {"dataset": str(dataset_dir), "seed": seed, "n": n, "n_fail": n_fail,
                                 "n_nonfail": n_nonfail, "views": list(views),
