@@ -6,7 +6,7 @@
 - ``mjx_hj.vl.cli``: ``latents`` (latent datasets of camera views for VL filters);
 - ``mjx_hj.vl.encoder_cli``: ``encoder pretrain``, ``encoder probe`` (the default embedded encoder);
 - ``mjx_hj.dataset.cli``: ``dataset build``, ``dataset check``, ``dataset card`` (the trajectory dataset);
-- ``mjx_hj.vlm.cli``: ``vlm-eval``, ``vlm-report`` (VLMs as failure functions).
+- ``mjx_hj.vlm.cli``: ``vlm-eval``, ``vlm-train-classifier``, ``vlm-report`` (VLMs as failure functions).
 
 A room registers with ``register(commands, bench)`` where both are argparse sub-parser
 groups; each parser sets ``func=callable(args) -> int``. The hub is the one error path: an

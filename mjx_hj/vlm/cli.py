@@ -1,6 +1,6 @@
 """``mjx-hj vlm-eval``, ``mjx-hj vlm-train-classifier`` and ``mjx-hj vlm-report``: VLMs as failure functions (issue 15).
 
-    mjx-hj vlm-eval --dataset DIR --technique single|pairwise|window|probe --backend openai|oracle --out DIR
+    mjx-hj vlm-eval --dataset DIR --technique single|pairwise|window|probe --backend openai|oracle|classifier --out DIR
                     [--base-url URL --model NAME --api-key-env VAR --concurrency 4 --timeout 120 --cache DIR]
     mjx-hj vlm-eval ... --backend classifier --classifier DIR [--allow-trained-trajectories]
     mjx-hj vlm-train-classifier --dataset DIR --out DIR [--labels-from RUN --heldout 0.25 --seed 0]
