@@ -188,12 +188,23 @@ def test_labels_from_a_vlm_run_are_what_it_learns(trained, encoder, tmp_path):
     pred = weak.probabilities(encoder, ds, frames) > classifier.THRESHOLD
     balanced = 0.5 * (np.mean(pred[truth]) + np.mean(~pred[~truth]))
     assert balanced < 0.5, balanced
+    # a real vlm-eval run (the oracle's, on one training trajectory) reads back as its answers
+    seen = clf.spec["dataset"]["train_trajectories"][0]
+    oracle = harness.run_eval(SAMPLE, "single", OracleJudge(), tmp_path / "oracle", n_fail=5, n_nonfail=5,
+                              trajectories=[seen])
+    frames, labels, was_unparsed, judge = classifier.labels_from_run(tmp_path / "oracle", ds)
+    assert judge == "oracle" and not was_unparsed.any() and len(frames) == 10
+    assert labels.tolist() == [r["truth"]["failure"] for r in oracle["rows"]]
     # a run of another technique, or of another dataset, is refused by name
     (run / "results.json").write_text(json.dumps({"technique": "window", "rows": rows}))
     with pytest.raises(ValueError, match="is a 'window' run"):
         classifier.labels_from_run(run, ds)
     (run / "results.json").write_text(json.dumps({"technique": "single", "rows": [{**rows[0], "frames": [[99, 0]]}]}))
     with pytest.raises(ValueError, match="names trajectory 99, the dataset holds 8"):
+        classifier.labels_from_run(run, ds)
+    (run / "results.json").write_text(json.dumps({"technique": "single", "rows": rows,
+                                                  "config": {"dataset": "elsewhere", "dataset_fingerprint": "0" * 64}}))
+    with pytest.raises(ValueError, match="was made on another dataset"):
         classifier.labels_from_run(run, ds)
     # the sub-command: bad input is one line, exit 2, nothing written
     assert main(["vlm-train-classifier", "--dataset", str(SAMPLE), "--out", str(tmp_path / "bad"),

@@ -23,7 +23,6 @@ missing file is a clear error.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 from typing import Any, Sequence
@@ -32,6 +31,7 @@ import numpy as np
 
 from mjx_hj.errors import UserError
 from mjx_hj.outputs import file_sha256
+from mjx_hj.vlm.harness import dataset_fingerprint
 
 FORMAT = "mjx-hj-failure-classifier-v1"
 SPEC_FILE, WEIGHTS_FILE = "classifier.json", "weights.npz"
@@ -39,19 +39,10 @@ WEIGHT_KEYS = ("mean", "std", "w1", "b1", "w2", "b2")
 TECHNIQUES = ("single", "pairwise", "window")  # probes ask which object: not a failure function's question
 THRESHOLD = 0.5
 POOLING = "mean"
-# dataset.json fields that change neither which trajectories are simulated nor their labels
-# (a dataset grown with more trajectories, or re-rendered at another size, is the same one).
-FINGERPRINT_IGNORES = ("trajectories", "size", "fps", "diagnostic", "cameras", "num_envs")
 ENCODE_BATCH = 256
 
 
 # ---------------------------------------------------------------- data
-def dataset_fingerprint(ds: Any) -> str:
-    """sha256 of the dataset's ``dataset.json`` without :data:`FINGERPRINT_IGNORES`."""
-    config = {k: v for k, v in ds.config.items() if k not in FINGERPRINT_IGNORES}
-    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
-
-
 def split_trajectories(names: Sequence[str], heldout: float, seed: int) -> tuple[list[str], list[str]]:
     """(train, held-out) trajectory names: ``round(heldout * N)`` held out (at least one of each
     when ``0 < heldout < 1``), drawn with ``seed``; ``heldout`` 0 trains on all."""
@@ -112,6 +103,10 @@ def labels_from_run(run: str | Path, ds: Any) -> tuple[list[tuple[int, int]], np
         raise ValueError(f"--labels-from {path} is not a vlm-eval result ({type(err).__name__}: {err})") from None
     if technique != "single":
         raise ValueError(f"--labels-from {path} is a {technique!r} run; per-frame labels come from a 'single' run")
+    made_on = (res.get("config") or {}).get("dataset_fingerprint")
+    if made_on is not None and made_on != dataset_fingerprint(ds):
+        raise ValueError(f"--labels-from {path} was made on another dataset ({res['config'].get('dataset')}) "
+                         f"than {ds.path}: its frame indices would name other frames")
     frames, labels, unparsed = [], [], []
     lengths = {}
     for r in rows:
@@ -119,7 +114,7 @@ def labels_from_run(run: str | Path, ds: Any) -> tuple[list[tuple[int, int]], np
             (i, t), = r["frames"]
             answer = r.get("answer")
             label = answer["label"] if answer is not None else None
-        except (KeyError, TypeError, ValueError) as err:
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"--labels-from {path}: row {r.get('id') if isinstance(r, dict) else r!r} is not a "
                              f"single-state row ({type(err).__name__}: {err})") from None
         i, t = int(i), int(t)

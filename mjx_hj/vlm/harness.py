@@ -280,6 +280,20 @@ def evaluate(items: list[Item], judge: Any, images: Callable[[Item], list[np.nda
         return list(pool.map(run, items))
 
 
+# dataset.json fields that change neither which trajectories are simulated nor their labels
+# (a dataset grown with more trajectories, or re-rendered at another size, is the same one).
+FINGERPRINT_IGNORES = ("trajectories", "size", "fps", "diagnostic", "cameras", "num_envs")
+
+
+def dataset_fingerprint(ds: Any) -> str:
+    """sha256 of the dataset's ``dataset.json`` without :data:`FINGERPRINT_IGNORES`: which
+    trajectories a run's (trajectory, t) indices name."""
+    import hashlib
+
+    config = {k: v for k, v in ds.config.items() if k not in FINGERPRINT_IGNORES}
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+
+
 def restrict(records: list[dict[str, Any]], ds: Any, trajectories: list[str] | None) -> list[dict[str, Any]]:
     """The records of the named trajectories only (None: all); an unknown name is an error."""
     if trajectories is None:
@@ -315,8 +329,8 @@ def run_eval(dataset_dir: str | Path, technique: str, judge: Any, out: str | Pat
         images = DatasetImages(ds, views) if getattr(judge, "needs_images", True) else (lambda item: [])
         rows = evaluate(items, judge, images, concurrency, prompt_dir)
         result = write_results(directory, technique, judge, rows,
-                               {"dataset": str(dataset_dir), "seed": seed, "n": n, "n_fail": n_fail,
-                                "n_nonfail": n_nonfail, "views": list(views),
+                               {"dataset": str(dataset_dir), "dataset_fingerprint": dataset_fingerprint(ds),
+                                "seed": seed, "n": n, "n_fail": n_fail, "n_nonfail": n_nonfail, "views": list(views),
                                 "prompts": str(prompt_dir) if prompt_dir else "shipped",
                                 "trajectories": trajectories if trajectories is not None else "all"})
     return result
