@@ -13,6 +13,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mjx_hj.vlm import metrics, prompts
+from mjx_hj.vlm.metrics import PAIR_CATEGORIES
 from mjx_hj.vlm.backends import JudgeError
 from mjx_hj.vlm.parser import REMINDER, ParseError, check_technique, parse_answer
 
@@ -118,6 +119,11 @@ def _pair_item(rng: np.random.Generator, category: str, safer: dict[str, Any], w
                 {"pref": "i<j" if swap else "i>j", "category": category}, ((a["traj"], a["t"]), (b["traj"], b["t"])))
 
 
+def _count_pairs(pa: list[dict[str, Any]], pb: list[dict[str, Any]], ok: Callable[[dict, dict], bool]) -> int:
+    """Distinct unordered frame pairs (a in ``pa``, b in ``pb``, other frames, ``ok``) of one trajectory."""
+    return len({tuple(sorted((a["t"], b["t"]))) for a in pa for b in pb if a["t"] != b["t"] and ok(a, b)})
+
+
 def sample_pairs(records: list[dict[str, Any]], n_fail_nonfail: int = 250, n_nonfail_nonfail: int = 125,
                  n_fail_fail: int = 125, seed: int = 0, min_separation: float = 0.01) -> list[Item]:
     """Pairs of frames of one rollout: failure vs non-failure (the non-failure is safer); two
@@ -144,7 +150,11 @@ def sample_pairs(records: list[dict[str, Any]], n_fail_nonfail: int = 250, n_non
                 continue
             seen.add(key)
             items.append(_pair_item(rng, category, *((a, b) if safer_first(a, b) else (b, a))))
-        _need(f"distinct {category} pairs", len(items), n, f"--n-{category.replace('_', '-')}")
+        if len(items) < n:  # the draw fell short: say how many such pairs exist at all
+            have = sum(_count_pairs(pa, pb, ok) for _, pa, pb in eligible)
+            found = f"the dataset holds only {have}" if have < n else f"{len(items)} drawn in {50 * n} tries of {have}"
+            raise ValueError(f"{n} distinct {category} pairs asked for, {found}; ask for a smaller --n (pairwise "
+                             f"splits it 2:1:1 over {list(PAIR_CATEGORIES)}) or build a larger dataset")
         return items
 
     fails = lambda rs: [r for r in rs if r["failure"]]
@@ -233,7 +243,9 @@ def query(item: Item, judge: Any, images: list[np.ndarray], prompt_dir: str | Pa
     """One result row: the judge's answer parsed, with one retry (the strict-JSON reminder added)
     when the first answer does not parse; a judge that cannot answer leaves ``error`` set."""
     prompt = item.prompt(prompt_dir)
-    ask = (lambda p: judge.answer_item(item, p, images)) if getattr(judge, "privileged", False) \
+    # Judges that answer from the item's frames (the oracle's labels, the classifier's latents)
+    # have answer_item; VLMs see only the prompt and the images.
+    ask = (lambda p: judge.answer_item(item, p, images)) if hasattr(judge, "answer_item") \
         else (lambda p: judge.answer(p, images))
     row: dict[str, Any] = {"id": item.id, "frames": [list(f) for f in item.frames], "truth": item.truth,
                            "answer": None, "raw": [], "retried": False, "parse_failure": False, "error": None,
@@ -268,22 +280,59 @@ def evaluate(items: list[Item], judge: Any, images: Callable[[Item], list[np.nda
         return list(pool.map(run, items))
 
 
+# dataset.json fields that change neither which trajectories are simulated nor their labels
+# (a dataset grown with more trajectories, or re-rendered at another size, is the same one).
+FINGERPRINT_IGNORES = ("trajectories", "size", "fps", "diagnostic", "cameras", "num_envs")
+
+
+def dataset_fingerprint(ds: Any) -> str:
+    """sha256 of the dataset's ``dataset.json`` without :data:`FINGERPRINT_IGNORES`: which
+    trajectories a run's (trajectory, t) indices name."""
+    import hashlib
+
+    config = {k: v for k, v in ds.config.items() if k not in FINGERPRINT_IGNORES}
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
+
+
+def restrict(records: list[dict[str, Any]], ds: Any, trajectories: list[str] | None) -> list[dict[str, Any]]:
+    """The records of the named trajectories only (None: all); an unknown name is an error."""
+    if trajectories is None:
+        return records
+    unknown = sorted(set(trajectories) - set(ds.names))
+    if unknown:
+        raise ValueError(f"trajectories {unknown} are not in {ds.path}; it holds {ds.names}")
+    keep = {ds.names.index(n) for n in trajectories}
+    return [r for r in records if r["traj"] in keep]
+
+
 def run_eval(dataset_dir: str | Path, technique: str, judge: Any, out: str | Path, seed: int = 0,
              n: int | None = None, n_fail: int = 250, n_nonfail: int = 250, concurrency: int = 4,
-             views: tuple[str, str] = DEFAULT_VIEWS, prompt_dir: str | Path | None = None) -> dict[str, Any]:
-    """Sample ``technique``'s set from the dataset, ask ``judge``, score, write ``out/results.json``; returns it."""
+             views: tuple[str, str] = DEFAULT_VIEWS, prompt_dir: str | Path | None = None,
+             trajectories: list[str] | None = None) -> dict[str, Any]:
+    """Sample ``technique``'s set from the dataset (from ``trajectories`` only if named, else from
+    those the judge's ``eval_trajectories(ds)`` allows, else all), let the judge ``prepare(ds, items)``
+    if it has that, ask it, score, write ``out/results.json``; returns it."""
     import mjx_hj.dataset
     from mjx_hj.outputs import output_dir
 
     check_technique(technique)
     ds = mjx_hj.dataset.open(dataset_dir)
-    items = sample(technique, frame_records(ds), seed=seed, n=n, n_fail=n_fail, n_nonfail=n_nonfail)
+    if trajectories is None and hasattr(judge, "eval_trajectories"):
+        trajectories = judge.eval_trajectories(ds)  # a learned judge: its unseen trajectories
+    records = restrict(frame_records(ds), ds, trajectories)
+    items = sample(technique, records, seed=seed, n=n, n_fail=n_fail, n_nonfail=n_nonfail)
+    if hasattr(judge, "prepare"):
+        judge.prepare(ds, items)
     with output_dir(out) as directory:
-        rows = evaluate(items, judge, DatasetImages(ds, views), concurrency, prompt_dir)
+        # A judge that answers from the frames' indices (the classifier encodes its own views)
+        # says needs_images = False: no composite is decoded for it.
+        images = DatasetImages(ds, views) if getattr(judge, "needs_images", True) else (lambda item: [])
+        rows = evaluate(items, judge, images, concurrency, prompt_dir)
         result = write_results(directory, technique, judge, rows,
-                               {"dataset": str(dataset_dir), "seed": seed, "n": n, "n_fail": n_fail,
-                                "n_nonfail": n_nonfail, "views": list(views),
-                                "prompts": str(prompt_dir) if prompt_dir else "shipped"})
+                               {"dataset": str(dataset_dir), "dataset_fingerprint": dataset_fingerprint(ds),
+                                "seed": seed, "n": n, "n_fail": n_fail, "n_nonfail": n_nonfail, "views": list(views),
+                                "prompts": str(prompt_dir) if prompt_dir else "shipped",
+                                "trajectories": trajectories if trajectories is not None else "all"})
     return result
 
 
