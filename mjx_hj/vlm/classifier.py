@@ -214,12 +214,13 @@ class FailureClassifier:
         return predict(self.weights, encode_frames(encoder, ds, frames, self.spec["views"]))
 
     def save(self, directory: str | Path) -> Path:
-        from mjx_hj.outputs import output_dir
+        from mjx_hj import outputs
 
-        with output_dir(directory) as d:
-            np.savez(d / WEIGHTS_FILE, **self.weights)
+        with outputs.output_dir(directory) as d:
+            with outputs.atomic_path(d / WEIGHTS_FILE) as tmp, open(tmp, "wb") as f:
+                np.savez(f, **self.weights)
             spec = {**self.spec, "weights_sha256": file_sha256(d / WEIGHTS_FILE)}
-            (d / SPEC_FILE).write_text(json.dumps(spec, indent=1))
+            outputs.write_text_atomic(d / SPEC_FILE, json.dumps(spec, indent=1))  # last: marks completeness
         return Path(directory)
 
 
