@@ -299,7 +299,7 @@ def test_prompts_carry_the_constraint_definition_and_fields():
 def test_bad_input_names_the_value_and_the_accepted_ones(monkeypatch, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"unknown technique 'video'; accepted techniques: \['single', 'pairwise', 'window', 'probe'\]"):
         check_technique("video")
-    with pytest.raises(ValueError, match=r"unknown backend 'gemini'; accepted backends: \['openai', 'oracle', 'classifier'\]"):
+    with pytest.raises(ValueError, match=r"unknown backend 'gemini'; accepted backends: \['openai', 'hf', 'oracle', 'classifier'\]"):
         check_backend("gemini")
     monkeypatch.delenv("NO_SUCH_VLM_KEY", raising=False)
     with pytest.raises(ValueError, match="--api-key-env 'NO_SUCH_VLM_KEY'"):

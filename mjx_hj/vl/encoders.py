@@ -371,6 +371,8 @@ _NEEDED_FILES = {
     "tokenizer": "tokenizer.json or tokenizer.model, with tokenizer_config.json",
     "image processor": "preprocessor_config.json",
     "model": "config.json and *.safetensors / *.bin weights",
+    # the vlm hf judge's processor: tokenizer + image processor + chat template
+    "processor": "tokenizer files, preprocessor_config.json / processor_config.json",
 }
 
 

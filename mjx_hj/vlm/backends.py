@@ -1,4 +1,4 @@
-"""Judges that answer evaluation prompts: the protocol, an OpenAI-compatible chat-completions client (stdlib HTTP, cache, backoff), the privileged-label oracle and (``classifier.py``) the learned classifier."""
+"""Judges that answer evaluation prompts: the protocol, an OpenAI-compatible chat-completions client (stdlib HTTP, cache, backoff), the privileged-label oracle, (``hf_backend.py``) local transformers VLMs and (``classifier.py``) the learned classifier."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ import numpy as np
 from mjx_hj import outputs
 from mjx_hj.errors import UserError
 
-BACKENDS: tuple[str, ...] = ("openai", "oracle", "classifier")
+BACKENDS: tuple[str, ...] = ("openai", "hf", "oracle", "classifier")
 RETRY_STATUS = (429, 500, 502, 503, 504)
 
 
@@ -219,6 +219,7 @@ class OracleJudge:
 
 def make_judge(backend: str, **options: Any) -> Any:
     """The judge ``backend`` names (:data:`BACKENDS`); openai takes :class:`OpenAIJudge`'s options,
+    hf :class:`mjx_hj.vlm.hf_backend.HFJudge`'s (``model_dir``, ``max_new_tokens``, ``device``, ``dtype``, ``cache_dir``),
     classifier ``directory`` and ``allow_trained`` (:class:`mjx_hj.vlm.classifier.ClassifierJudge`)."""
     check_backend(backend)
     if backend == "oracle":
@@ -229,6 +230,10 @@ def make_judge(backend: str, **options: Any) -> Any:
         if not options.get("directory"):
             raise ValueError("the classifier backend needs --classifier DIR (made by mjx-hj vlm-train-classifier)")
         return ClassifierJudge(options["directory"], allow_trained=bool(options.get("allow_trained")))
+    if backend == "hf":
+        from mjx_hj.vlm.hf_backend import make_hf_judge
+
+        return make_hf_judge(**options)
     if not options.get("base_url") or not options.get("model"):
         raise ValueError("the openai backend needs --base-url and --model")
     return OpenAIJudge(**options)

@@ -2,6 +2,7 @@
 
     mjx-hj vlm-eval --dataset DIR --technique single|pairwise|window|probe --backend openai|oracle|classifier --out DIR
                     [--base-url URL --model NAME --api-key-env VAR --concurrency 4 --timeout 120 --cache DIR]
+    mjx-hj vlm-eval ... --backend hf --model-dir DIR [--max-new-tokens 256 --device auto --dtype auto --cache DIR]
     mjx-hj vlm-eval ... --backend classifier --classifier DIR [--allow-trained-trajectories]
     mjx-hj vlm-train-classifier --dataset DIR --out DIR [--labels-from RUN --heldout 0.25 --seed 0]
     mjx-hj vlm-report DIR [DIR ...]
@@ -31,6 +32,10 @@ def register(commands: Any, bench: Any) -> None:
     e.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
     e.add_argument("--max-tries", type=int, default=5, help="requests per query at most (backoff on 429/5xx/timeout)")
     e.add_argument("--cache", help="response cache directory (repeats cost nothing)")
+    e.add_argument("--model-dir", help="hf backend: a local transformers VLM directory (never downloaded)")
+    e.add_argument("--max-new-tokens", type=int, default=256, help="hf backend: tokens generated at most (greedy)")
+    e.add_argument("--device", default="auto", help="hf backend: auto (cuda if torch sees one), cpu or cuda")
+    e.add_argument("--dtype", default="auto", help="hf backend: auto (the checkpoint's), float32, bfloat16 or float16")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--n", type=int, help="set size (window 276, probe 250 per question, pairwise 500 split 2:1:1)")
     e.add_argument("--n-fail", type=int, default=250, help="single: failure frames")
@@ -78,6 +83,9 @@ def run_eval(args: argparse.Namespace) -> int:
             raise ValueError(f"--technique {args.technique!r} is not applicable to the classifier (a failure "
                              f"function); accepted: {list(CLASSIFIER_TECHNIQUES)}")
         options = {"directory": args.classifier, "allow_trained": args.allow_trained_trajectories}
+    elif args.backend == "hf":
+        options = {"model_dir": args.model_dir, "max_new_tokens": args.max_new_tokens, "device": args.device,
+                   "dtype": args.dtype, "cache_dir": args.cache}
     else:
         options = {"base_url": args.base_url, "model": args.model, "api_key_env": args.api_key_env,
                    "timeout": args.timeout, "max_tries": args.max_tries, "cache_dir": args.cache}
