@@ -7,4 +7,18 @@ killed the whole test run. Tests share compiled functions through module-level f
 
 from __future__ import annotations
 
+import socket
+
 import mjx_hj  # noqa: F401  (XLA and GL defaults before jax is imported)
+import pytest
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Any socket connection in the test fails loudly (the offline-only paths: encoders, hf judges)."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"network access attempted: {args[1:] if len(args) > 1 else args}")
+
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)

@@ -9,7 +9,6 @@ and bad directories are one-line errors naming them. Socket connects are refused
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 
 import pytest
@@ -68,13 +67,6 @@ def model_dir(tmp_path_factory):
     return build_tiny_llava(tmp_path_factory.mktemp("vlm") / "tiny-llava")
 
 
-@pytest.fixture
-def no_network(monkeypatch):
-    def refuse(*args, **kwargs):
-        raise AssertionError(f"network access attempted: {args[1:] if len(args) > 1 else args}")
-
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
 
 
 def _results(out: Path) -> dict:
