@@ -352,9 +352,9 @@ def read_model_type(directory: str) -> str:
     return model_type
 
 
-def _offline_transformers():
+def offline_transformers(user: str = "the hf encoder"):
     """torch and transformers, imported with the hub switched offline (weights are never
-    downloaded at run time)."""
+    downloaded at run time); without them a UserError naming ``user`` and the extra to install."""
     os.environ["HF_HUB_OFFLINE"] = "1"
     os.environ["TRANSFORMERS_OFFLINE"] = "1"
     try:
@@ -362,7 +362,7 @@ def _offline_transformers():
         import transformers
     except ImportError as err:
         raise UserError(
-            f"the hf encoder needs torch and transformers (pip install -e \".[vl]\"): {err}"
+            f"{user} needs torch and transformers (pip install -e \".[vl]\"): {err}"
         ) from err
     return torch, transformers
 
@@ -376,7 +376,7 @@ _NEEDED_FILES = {
 }
 
 
-def _load_part(what: str, directory: str, loader, **kwargs):
+def load_part(what: str, directory: str, loader, **kwargs):
     """``loader(directory, local_files_only=True)``; a missing or corrupt file becomes one
     OSError line naming the part, the directory and the files it needs."""
     from safetensors import SafetensorError
@@ -407,12 +407,12 @@ class HFEncoder(Encoder):
             raise ValueError(f"task_instruction must be a str, got {type(task_instruction).__name__}")
         self.directory = os.path.abspath(directory) if directory else directory
         self.model_type = read_model_type(directory)
-        torch, transformers = _offline_transformers()
+        torch, transformers = offline_transformers()
         self._torch = torch
         self.task_instruction = task_instruction
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.tokenizer = _load_part("tokenizer", directory, transformers.AutoTokenizer.from_pretrained)
-        self.image_processor = _load_part(
+        self.tokenizer = load_part("tokenizer", directory, transformers.AutoTokenizer.from_pretrained)
+        self.image_processor = load_part(
             "image processor", directory, transformers.AutoImageProcessor.from_pretrained
         )
         model_class = {
@@ -420,7 +420,7 @@ class HFEncoder(Encoder):
             "clip": transformers.CLIPModel,
             "paligemma": transformers.PaliGemmaForConditionalGeneration,
         }[self.model_type]
-        model = _load_part("model", directory, model_class.from_pretrained, dtype=torch.float32)
+        model = load_part("model", directory, model_class.from_pretrained, dtype=torch.float32)
         self.model = model.to(self.device).eval()
         config = self.model.config
         self.image_size = int(config.vision_config.image_size)

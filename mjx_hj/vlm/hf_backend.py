@@ -48,7 +48,7 @@ class HFJudge:
 
     def __init__(self, model_dir: str | Path, max_new_tokens: int = 256, device: str = "auto", dtype: str = "auto",
                  cache_dir: str | Path | None = None):
-        from mjx_hj.vl.encoders import _load_part, _offline_transformers, directory_hash
+        from mjx_hj.vl.encoders import directory_hash, load_part, offline_transformers
 
         directory = check_model_dir(model_dir)
         if isinstance(max_new_tokens, bool) or not isinstance(max_new_tokens, int) or max_new_tokens < 1:
@@ -57,17 +57,17 @@ class HFJudge:
             raise ValueError(f"--device {device!r} is not one of {list(DEVICES)}")
         if dtype not in DTYPES:
             raise ValueError(f"--dtype {dtype!r} is not one of {list(DTYPES)}")
-        torch, transformers = _offline_transformers()
+        torch, transformers = offline_transformers("the hf VLM judge")
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         elif device == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda: torch sees no CUDA device; use --device cpu")
-        self.processor = _load_part("processor", str(directory), transformers.AutoProcessor.from_pretrained)
+        self.processor = load_part("processor", str(directory), transformers.AutoProcessor.from_pretrained)
         if getattr(self.processor, "chat_template", None) is None:
             raise ValueError(f"the processor of {directory} has no chat template (chat_template.jinja or "
                              "chat_template in processor_config.json); an instruction-tuned VLM has one")
         torch_dtype = "auto" if dtype == "auto" else getattr(torch, dtype)
-        self.model = _load_part("model", str(directory), transformers.AutoModelForImageTextToText.from_pretrained,
+        self.model = load_part("model", str(directory), transformers.AutoModelForImageTextToText.from_pretrained,
                                 dtype=torch_dtype).to(device).eval()
         self.torch, self.device, self.max_new_tokens = torch, device, max_new_tokens
         self.directory, self.weights_hash = directory, directory_hash(str(directory))
