@@ -323,13 +323,9 @@ class TrainedFilter:
         with ocp.StandardCheckpointer() as checkpointer:
             checkpointer.save(os.path.join(path, "params"), params, force=True)
             checkpointer.wait_until_finished()
-        _write(os.path.join(path, "config.json"), self.spec.config_json)
-        _write(os.path.join(path, "vocabulary.json"), json.dumps(list(self.spec.vocabulary)))
-        _write(os.path.join(path, "spec.json"), spec.to_json())  # last: marks completeness
-
-
-def _write(path: str, text: str) -> None:
-    outputs.write_text_atomic(path, text)
+        outputs.write_text_atomic(os.path.join(path, "config.json"), self.spec.config_json)
+        outputs.write_text_atomic(os.path.join(path, "vocabulary.json"), json.dumps(list(self.spec.vocabulary)))
+        outputs.write_text_atomic(os.path.join(path, "spec.json"), spec.to_json())  # last: marks completeness
 
 
 def abstract_params(spec: FilterSpec) -> dict[str, Any]:

@@ -79,8 +79,7 @@ def evaluate_variant(env: Env, trained: TrainedFilter, *, seed: int, episodes: i
                      selection: str = "direct") -> dict[str, Any]:
     """One member's deployed filter on the fixed scenes ``scene_keys(seed, episodes)`` of
     :mod:`mjx_hj.eval`: its failure rate, task score (SR) and intervention rate (IR)."""
-    filt = deployed_filter(trained, selection)
-    evaluation = protocols.evaluate_protocol(env, filt, scenes=episodes, seed=seed)
+    evaluation = protocols.evaluate_protocol(env, deployed_filter(trained, selection), scenes=episodes, seed=seed)
     return evaluation_columns(evaluation, "filtered")
 
 
@@ -137,13 +136,14 @@ def sweep(
 
     ``time_limit_s``: train until the epoch that passes that much wall clock (as ``mjx-hj
     train --time-limit``; the discount schedules follow the clock). ``selection``: how the
-    deployed filters pick a safe action (:data:`mjx_hj.safety_filter.SELECTIONS`). Each row has the variant's last learning numbers, the nominal's and its deployed filter's
+    deployed filters pick a safe action (:data:`mjx_hj.safety_filter.SELECTIONS`).
+
+    Each row has the variant's last learning numbers, the nominal's and its deployed filter's
     failure rate and task score on the same fixed scenes, its intervention rate, and
     ``nonfinite`` (true, with a warning on stderr, when any of these is not finite).
     """
     validation.integer("--eval-episodes", eval_episodes, 1)
-    if selection not in safety.SELECTIONS:
-        raise ValueError(f"unknown selection {selection!r}; accepted: {list(safety.SELECTIONS)}")
+    protocols.filter_config(base.task, selection)  # the preset refuses an unknown selection, before training
     validation.seed("eval_seed", eval_seed)
     population = Population(tuple(configs))
     result = run(env, population, out_dir=out_dir, resume=resume, progress=progress, label="sweep",
@@ -152,9 +152,9 @@ def sweep(
     # compiles once and each member's parameters are its arguments.
     spec = filter_spec(env, base, 1)
     params = jax.device_get((result.state.training.actor_params, result.state.training.critic_params))
+    members = [jax.tree.map(lambda x, k=k: x[k], params) for k in range(len(configs))]  # (actor, critic)
     if out_dir is not None and jax.process_index() == 0:  # before the evaluation: nothing trained is lost
-        for k, config in enumerate(configs):
-            actor, critic = jax.tree.map(lambda x, k=k: x[k], params)
+        for k, (config, (actor, critic)) in enumerate(zip(configs, members)):
             TrainedFilter(actor, critic, filter_spec(env, config, 1)).save(
                 os.path.join(os.fspath(out_dir), "filters", f"variant_{k}")
             )
@@ -164,8 +164,7 @@ def sweep(
     last = result.history[-1]["metrics"] if result.history else {}
     wall = sum(h["wall_s"] for h in result.history)
     rows = []
-    for k, config in enumerate(configs):
-        actor, critic = jax.tree.map(lambda x, k=k: x[k], params)
+    for k, (config, (actor, critic)) in enumerate(zip(configs, members)):
         row: dict[str, Any] = {"variant": k, "label": label(config, base)}
         row.update({name: float(last[name][k]) for name in LEARNING_COLUMNS if name in last})
         row.update(nominal)
