@@ -101,6 +101,33 @@ def test_classifier_beats_chance_on_trajectories_it_never_saw(trained, encoder, 
     assert line.split()[1] == f"{m['acc']:.3f}" and line.split()[-2:] == ["-", "-"]  # no probes
 
 
+class _NaNLatents:
+    """The real default encoder whose tokens come back NaN (a fault in the encoder's input)."""
+
+    def __init__(self, encoder):
+        self._encoder = encoder
+
+    def __getattr__(self, name):
+        return getattr(self._encoder, name)
+
+    def encode(self, *args, **kwargs):
+        from mjx_hj.vl.encoders import TokenLatents
+
+        lat = self._encoder.encode(*args, **kwargs)
+        return TokenLatents(np.full_like(lat.tokens, np.nan), lat.mask)
+
+
+def test_frames_with_nonfinite_latents_are_judged_failures_and_counted(trained, encoder, tmp_path, capsys):
+    """Fail closed, loudly: a frame whose latents are not finite is answered "failure", counted in
+    the run's stats and warned about on stderr."""
+    _, directory = trained
+    judge = classifier.ClassifierJudge(directory, encoder=_NaNLatents(encoder))
+    res = harness.run_eval(SAMPLE, "single", judge, tmp_path / "single", n_fail=5, n_nonfail=5)
+    assert res["stats"]["nonfinite_frames"] == res["stats"]["frames_encoded"] == 10
+    assert res["metrics"]["acc_fail"] == 1.0 and res["metrics"]["acc_nonfail"] == 0.0
+    assert "10 of 10 frames had non-finite latents" in capsys.readouterr().err
+
+
 def test_classifier_refuses_its_training_trajectories_and_probes(trained, encoder, tmp_path):
     clf, directory = trained
     ds = dataset.open(SAMPLE)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -211,7 +212,13 @@ class FailureClassifier:
     spec: dict[str, Any]
 
     def probabilities(self, encoder: Any, ds: Any, frames: Sequence[tuple[int, int]]) -> np.ndarray:
-        return predict(self.weights, encode_frames(encoder, ds, frames, self.spec["views"]))
+        return self.counted_probabilities(encoder, ds, frames)[0]
+
+    def counted_probabilities(self, encoder: Any, ds: Any,
+                              frames: Sequence[tuple[int, int]]) -> tuple[np.ndarray, int]:
+        """p(failure) of ``frames`` and how many of them had non-finite latents (given p = 1)."""
+        x = encode_frames(encoder, ds, frames, self.spec["views"])
+        return predict(self.weights, x), int(np.sum(~np.all(np.isfinite(x), axis=1)))
 
     def save(self, directory: str | Path) -> Path:
         from mjx_hj import outputs
@@ -334,7 +341,7 @@ class ClassifierJudge:
         self.classifier, self.encoder = load(directory, encoder)
         self.directory, self.allow_trained = str(directory), allow_trained
         self.name = f"classifier:{Path(directory).name}"
-        self.stats = {"frames_encoded": 0}
+        self.stats = {"frames_encoded": 0, "nonfinite_frames": 0}  # non-finite latents: judged failures
         self.needs_images = False  # it encodes the raw views itself (encode_frames)
         self._p: dict[tuple[int, int], float] = {}
 
@@ -371,7 +378,12 @@ class ClassifierJudge:
             self._dataset, self._p = key, {}
         todo = [f for f in frames if f not in self._p]  # probabilities are kept per dataset: encode once
         if todo:
-            self._p.update(zip(todo, self.classifier.probabilities(self.encoder, ds, todo).tolist()))
+            p, nonfinite = self.classifier.counted_probabilities(self.encoder, ds, todo)
+            self._p.update(zip(todo, p.tolist()))
+            self.stats["nonfinite_frames"] += nonfinite
+            if nonfinite:
+                print(f"warning: {nonfinite} of {len(todo)} frames had non-finite latents; the classifier "
+                      "judged them failures (fail closed)", file=sys.stderr)
         self.stats["frames_encoded"] += len(todo)
 
     def probability(self, frame: tuple[int, int]) -> float:
