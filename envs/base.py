@@ -97,6 +97,12 @@ class Env(abc.ABC):
     def nominal_action(self, state: State) -> jax.Array:
         """The task's scripted controller; it ignores the constraint."""
 
+    def near_goal(self, state: State) -> jax.Array | None:
+        """Whether ``state`` lies in the task's goal region, where the filter must hand control
+        back for the task to finish (training statistics: ``collect/near_goal_fraction``);
+        None for tasks that define no such region."""
+        return None
+
     @property
     @abc.abstractmethod
     def observation_size(self) -> int:
@@ -183,6 +189,9 @@ class Wrapper(ConstrainedEnv):
 
     def reset_with_constraint(self, rng: jax.Array, code: jax.Array) -> State:
         return self.env.reset_with_constraint(rng, code)
+
+    def near_goal(self, state: State) -> jax.Array | None:
+        return self.env.near_goal(state)
 
     def step(self, state: State, action: jax.Array) -> State:
         return self.env.step(state, action)

@@ -182,6 +182,11 @@ class SafeGrab(AvoidTask):
         inside = jnp.all(jnp.abs(block[:2] - self.goal_pos(d)[:2]) < self.config.goal_half)
         return inside & (block[2] < BLOCK_HALF + 0.01)
 
+    def near_goal(self, state: State) -> jax.Array:
+        """The block within 5 cm of the goal region (held or not): the descent and release."""
+        block = state.data["physics"].xpos[self._block_body]
+        return jnp.all(jnp.abs(block[:2] - self.goal_pos(state.data["physics"])[:2]) < self.config.goal_half + 0.05)
+
     def observe(self, d: mjx.Data, code: jax.Array) -> jax.Array:
         return jnp.concatenate([self.robot_state(d), self.object_poses(d), self.block_pose(d), self.goal_pos(d), code])
 

@@ -61,6 +61,38 @@ def reach_target(h: jax.Array, next_value: jax.Array, gamma: Scalar, terminal: j
 OBJECTIVES: dict[str, Callable[..., jax.Array]] = {"avoid": hj_target, "reach": reach_target}
 
 
+def multi_step_target(
+    target_fn: Callable[..., jax.Array],
+    h: jax.Array,
+    gamma: Scalar,
+    stop: jax.Array,
+    stop_value: jax.Array,
+    stop_unknown: jax.Array,
+) -> jax.Array:
+    """The HJ target of a segment's first state, backed up through ``k* + 1`` steps.
+
+    ``h`` ``[..., n]``: the (scaled) margins ``h(s_t), ..., h(s_{t+n-1})`` along one stream;
+    ``stop`` ``[...]`` (int): ``k*``, the position after which the segment is cut (the first
+    episode end, or ``n - 1``); ``stop_value`` ``[...]``: ``V(s_{t+k*+1})`` (a bootstrap, or
+    the absorbing end's margin); ``stop_unknown``: the successor at ``k*`` is unusable (the
+    one-step ``terminal`` case). Then::
+
+        y_{k*} = f(h_{k*}, stop_value),   y_k = f(h_k, y_{k+1})  for k < k*,   target = y_0
+
+    with ``f`` the one-step ``target_fn`` (:func:`hj_target` or :func:`reach_target`). At
+    ``n = 1`` (or ``k* = 0``) this is the one-step target. Positions after ``k*`` (another
+    episode) are ignored.
+    """
+    n = h.shape[-1]
+    stop = jnp.asarray(stop)
+    y = stop_value
+    for k in reversed(range(n)):
+        at_stop = target_fn(h[..., k], stop_value, gamma, stop_unknown)
+        inside = target_fn(h[..., k], y, gamma, False)
+        y = jnp.where(stop == k, at_stop, jnp.where(k < stop, inside, y))
+    return y
+
+
 def bellman_target(objective: str) -> Callable[..., jax.Array]:
     """The target function of ``objective`` (``"avoid"`` or ``"reach"``)."""
     if objective not in OBJECTIVES:

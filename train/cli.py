@@ -181,12 +181,11 @@ def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sw
     """Gradient steps/s of the update alone, env and gradient steps/s of whole epochs, and
     (``sweep = K > 0``) the epoch time of K vmapped variants against one."""
     from mjx_hj.train import loop
-    from mjx_hj.train.sac_hj import make_learn
 
     compile_s, epoch_s, state, prog, hyper, gammas = _epoch_time(env, loop.population_for(env, config), repeats)
 
     # The two halves alone: grad_steps SAC-HJ updates on the (filled) buffer, and collection.
-    learn = jax.jit(jax.vmap(make_learn(prog.actor, prog.critic, config.grad_steps, config.batch_size)))
+    learn = jax.jit(jax.vmap(prog.learn))
     learn_only = lambda s: s.replace(training=learn(s.training, s.buffer, gammas, hyper, s.key)[0])  # noqa: E731
     learn_s, state = best_time_s(learn_only, state, repeats)
     collect = jax.jit(jax.vmap(lambda ms, hy: prog.collect(env, ms, hy, ms.key)[0]))

@@ -54,6 +54,9 @@ class Hyper:
     log_alpha_min: jax.Array
     cost_scale: jax.Array
     twin_min_weight: jax.Array
+    n_step: jax.Array
+    n_step_tightening: jax.Array
+    restart_fraction: jax.Array
     exploration_noise: jax.Array
     behaviour_nominal: jax.Array
     behaviour_actor: jax.Array
@@ -132,6 +135,22 @@ class TrainConfig:
     # half the twins' spread, and the HJ recursion compounds that bias over 1 / (1 - gamma)
     # steps (issue 16's ablation measures it).
     twin_min_weight: float = 1.0
+    # Multi-step HJ targets (not in the paper; issue 16): each target backs up through up to
+    # n_step consecutive collected transitions (1: the paper's one-step Eq. 1), and rho in
+    # y = rho max(y_1, y_n) + (1 - rho) y_n (1: optimality tightening, the n-step value as a
+    # lower bound; 0: the plain n-step target). Both are traced (sweepable); the static
+    # segment_length (None: n_step; at most collect_steps) is how many transitions each
+    # sample holds, so members with n_step <= segment_length share one program.
+    # Online (GT) training only.
+    n_step: int = 1
+    n_step_tightening: float = 1.0
+    segment_length: int | None = None
+    # Data coverage (not in the paper; issue 16): the share of episode starts taken from
+    # states seen along recent rollouts of every behaviour (train.loop.restart_from_pool)
+    # instead of env.reset (traced, sweepable); restart_pool (static; None: on iff
+    # restart_fraction > 0) keeps the pool of such states, one per env.
+    restart_fraction: float = 0.0
+    restart_pool: bool | None = None
     # Behaviour policy (scalar: sweepable)
     exploration_noise: float = 0.3
     behaviour_nominal: float = 0.4
@@ -158,7 +177,7 @@ class TrainConfig:
         self._check_single_constraints()
         validation.seed("seed", self.seed)
         for name in ("epochs", "num_envs", "collect_steps", "grad_steps", "batch_size",
-                     "buffer_capacity", "hidden_size", "checkpoint_every", "log_every"):
+                     "buffer_capacity", "hidden_size", "checkpoint_every", "log_every", "n_step"):
             validation.integer(name, getattr(self, name), 1)
         validation.integer("depth", self.depth, 0)
         if self.total_env_steps is not None:
@@ -168,7 +187,18 @@ class TrainConfig:
                 f"buffer_capacity={self.buffer_capacity} must hold one step of all "
                 f"num_envs={self.num_envs} environments"
             )
+        if self.segment_length is not None:
+            validation.integer("segment_length", self.segment_length, 1)
+            if self.segment_length < self.n_step:
+                raise ValueError(f"segment_length={self.segment_length} is shorter than n_step={self.n_step}")
+        if self.segments > self.collect_steps:
+            raise ValueError(
+                f"n_step={self.n_step} (segment_length={self.segments}) exceeds collect_steps="
+                f"{self.collect_steps}: a segment must lie in the steps collected before the first update"
+            )
         self._check_scalars()
+        if self.restart_pool is False and self.restart_fraction > 0:
+            raise ValueError(f"restart_fraction={self.restart_fraction} needs the pool: restart_pool=False keeps none")
         if self.behaviour_nominal + self.behaviour_actor > 1.0 + 1e-9:
             raise ValueError(
                 f"behaviour_nominal + behaviour_actor = "
@@ -196,12 +226,24 @@ class TrainConfig:
         for name in ("weight_decay", "exploration_noise"):
             _scalar(name, getattr(self, name), 0.0, top)
         _scalar("tau", self.tau, 0.0, 1.0, low_open=True)
-        for name in ("behaviour_nominal", "behaviour_actor", "twin_min_weight"):
+        for name in ("behaviour_nominal", "behaviour_actor", "twin_min_weight", "n_step_tightening",
+                     "restart_fraction"):
             _scalar(name, getattr(self, name), 0.0, 1.0)
         for name in ("log_alpha_min", "filter_threshold") + (() if self.target_entropy is None else ("target_entropy",)):
             _scalar(name, getattr(self, name), -top, top)
 
     # Derived numbers
+    @property
+    def keeps_restart_pool(self) -> bool:
+        """Whether training keeps a pool of rollout states (static): ``restart_pool``, else
+        ``restart_fraction > 0``."""
+        return self.restart_fraction > 0 if self.restart_pool is None else bool(self.restart_pool)
+
+    @property
+    def segments(self) -> int:
+        """Transitions per sampled segment (static): ``segment_length``, else ``n_step``."""
+        return self.n_step if self.segment_length is None else self.segment_length
+
     @property
     def env_steps_per_epoch(self) -> int:
         return self.num_envs * self.collect_steps

@@ -78,6 +78,14 @@ class MemberState:
     buffer: replay.ReplayBuffer
     key: jax.Array
     epoch: jax.Array
+    # [N, ...] states seen along recent rollouts, episode starts for ``restart_fraction``
+    # (None: the config keeps no pool, every episode starts from ``env.reset``)
+    restart_pool: Any = None
+
+
+# Each step a pool slot takes its env's state with this probability: the pool holds a state
+# from about the last 1 / RATE = 32 steps of each stream (Safe Grab's nominal needs ~90 steps).
+RESTART_POOL_RATE = 1.0 / 32.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +99,8 @@ class ProgramShape:
     buffer_capacity: int
     hidden_size: int
     depth: int
+    segments: int  # transitions per sampled segment (1: the paper's one-step target)
+    keeps_restart_pool: bool  # a pool of rollout states to restart episodes from
     objective: str  # the HJ target (mjx_hj.hj.OBJECTIVES), resolved for the env
 
     @classmethod
@@ -206,7 +216,7 @@ class Program:
         self.learn = make_learn(
             self.actor, self.critic, shape.grad_steps, shape.batch_size,
             lambda batch: jax.lax.with_sharding_constraint(batch, batch_sharding), self.passthrough,
-            shape.objective,
+            shape.objective, shape.segments,
         )
         example = self._example_args()
         abstract = jax.eval_shape(jax.vmap(self._init_member), *example)
@@ -242,6 +252,7 @@ class Program:
             ),
             key=replicated,
             epoch=replicated,
+            restart_pool=None if abstract.restart_pool is None else everywhere(abstract.restart_pool, per_env),
         )
 
     def _env(self, code) -> Env:
@@ -255,7 +266,8 @@ class Program:
         one = jax.tree.map(lambda x: x[0], env_state)
         action = jnp.zeros((env.action_size,))
         nominal = action if self.passthrough else None
-        example = Transition(one.obs, action, one.h, one.obs, one.h, one.done, nominal, nominal)
+        ended = one.done if self.shape.segments > 1 else None  # multi-step segments are cut at ends
+        example = Transition(one.obs, action, one.h, one.obs, one.h, one.done, nominal, nominal, ended)
         return MemberState(
             training=training,
             env_state=env_state,
@@ -263,6 +275,7 @@ class Program:
             buffer=replay.init(example, self.shape.buffer_capacity, n),
             key=k_run,
             epoch=jnp.zeros((), jnp.int32),
+            restart_pool=env_state if self.shape.keeps_restart_pool else None,
         )
 
     def _behaviour(self, env: Env, training: TrainingState, state: State, mode, hyper: Hyper, key):
@@ -289,8 +302,8 @@ class Program:
         n = self.shape.num_envs
 
         def step(carry, key):
-            state, mode = carry
-            k_act, k_mode, k_reset = jax.random.split(key, 3)
+            state, mode, pool = carry
+            k_act, k_mode, k_reset, k_pool = jax.random.split(key, 4)
             action, overridden, nominal = self._behaviour(env, ms.training, state, mode, hyper, k_act)
             nxt = jax.vmap(env.step)(state, action)
             truncated = nxt.info.get("truncated", jnp.zeros_like(nxt.done))
@@ -304,27 +317,38 @@ class Program:
                 terminal=nxt.done * (1.0 - truncated),
                 nominal=nominal if keep else None,
                 next_nominal=jnp.nan_to_num(jax.vmap(env.nominal_action)(nxt)) if keep else None,
+                ended=nxt.done if self.shape.segments > 1 else None,
             )
             ended = nxt.done > 0.5
             mode = jnp.where(ended, draw_modes(k_mode, n, hyper), mode)
-            nxt = reset_where_done(env, nxt, jax.random.split(k_reset, n))
             stats = {
                 "collect/unsafe_fraction": jnp.mean(state.h < 0),
                 "collect/episodes_ended": jnp.sum(ended),
                 "collect/override_fraction": jnp.mean(overridden),
             }
-            return (nxt, mode), (transition, stats)
+            near = jax.vmap(env.near_goal)(state)
+            if near is not None:
+                stats["collect/near_goal_fraction"] = jnp.mean(near)
+            fresh = reset_where_done(env, nxt, jax.random.split(k_reset, n))
+            if pool is not None:
+                pool = refresh_restart_pool(pool, nxt, k_pool)
+                fresh, restarted = restart_from_pool(fresh, ended, pool, hyper.restart_fraction, k_pool)
+                stats["collect/episodes_restarted"] = jnp.sum(restarted)
+            return (fresh, mode, pool), (transition, stats)
 
         keys = jax.random.split(key, self.shape.collect_steps)
-        (state, mode), (transitions, stats) = jax.lax.scan(step, (ms.env_state, ms.mode), keys)
-        stats = {k: (jnp.sum(v) if k.endswith("ended") else jnp.mean(v)) for k, v in stats.items()}
-        return state, mode, transitions, stats
+        (state, mode, pool), (transitions, stats) = jax.lax.scan(
+            step, (ms.env_state, ms.mode, ms.restart_pool), keys
+        )
+        summed = ("collect/episodes_ended", "collect/episodes_restarted")
+        stats = {k: (jnp.sum(v) if k in summed else jnp.mean(v)) for k, v in stats.items()}
+        return state, mode, pool, transitions, stats
 
     def _epoch_member(self, ms: MemberState, hyper: Hyper, gamma, code):
         """One epoch of one member: collect, insert, learn, and probe ``V < 0`` on the buffer."""
         env = self._env(code)
         key, k_collect, k_learn, k_probe = jax.random.split(ms.key, 4)
-        env_state, mode, transitions, stats = self.collect(env, ms, hyper, k_collect)
+        env_state, mode, pool, transitions, stats = self.collect(env, ms, hyper, k_collect)
         buffer = replay.insert(ms.buffer, transitions)
         training, learned = self.learn(ms.training, buffer, gamma, hyper, k_learn)
         sample = replay.sample(buffer, k_probe, self.shape.batch_size)
@@ -333,8 +357,35 @@ class Program:
         probe_action = pass_through(mean_action(mu), sample.nominal, self.passthrough)
         value = jnp.min(self.critic.apply(training.critic_params, probe, probe_action), -1)
         metrics = {**learned, **stats, "gamma": gamma, "v_negative_fraction": jnp.mean(value < 0)}
-        ms = MemberState(training, env_state, mode, buffer, key, ms.epoch + 1)
+        ms = MemberState(training, env_state, mode, buffer, key, ms.epoch + 1, pool)
         return ms, metrics
+
+
+def refresh_restart_pool(pool: State, state: State, key: jax.Array) -> State:
+    """Each slot takes its env's ``state`` with probability :data:`RESTART_POOL_RATE`, where
+    that state is a running one (not an episode's end) with finite margin and observation."""
+    running = (state.done < 0.5) & jnp.isfinite(state.h) & jnp.all(jnp.isfinite(state.obs), axis=-1)
+    take = running & (jax.random.uniform(jax.random.fold_in(key, 0), running.shape) < RESTART_POOL_RATE)
+    return _where_envs(take, state, pool)
+
+
+def restart_from_pool(fresh: State, ended: jax.Array, pool: State, fraction: jax.Array,
+                      key: jax.Array) -> tuple[State, jax.Array]:
+    """Issue 16's data-coverage lever: of the episodes that just ``ended``, a share
+    ``fraction`` continue from a random pool slot's state (any stream's: the transport phase,
+    the goal region, near-misses of every behaviour) instead of ``fresh`` (``env.reset``).
+    The restored state keeps its episode clock, so the time limit still ends it. Returns the
+    states and which envs restarted from the pool."""
+    n = ended.shape[0]
+    use = ended & (jax.random.uniform(jax.random.fold_in(key, 1), (n,)) < fraction)
+    source = jax.random.randint(jax.random.fold_in(key, 2), (n,), 0, n)
+    picked = jax.tree.map(lambda x: x[source], pool)
+    return _where_envs(use, picked, fresh), use
+
+
+def _where_envs(mask: jax.Array, new: State, old: State) -> State:
+    """Per env (leading axis): ``new`` where ``mask``, else ``old``."""
+    return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
 _PROGRAMS: dict[tuple, Program] = {}

@@ -421,6 +421,11 @@ def _check_config(config: TrainConfig) -> None:
         raise ValueError(f"offline training is for VL filters: obs_mode {config.obs_mode!r} (give obs_mode='vl')")
     if config.total_env_steps is not None:
         raise ValueError("total_env_steps has no meaning on a fixed latent dataset: give epochs")
+    if config.segments != 1:
+        raise ValueError(
+            f"n_step={config.n_step}: multi-step targets need contiguous collected segments, which a "
+            "latent dataset does not keep; offline (VL) training takes n_step=1"
+        )
     if config.init_from is not None:
         raise ValueError("init_from (a warm start) is not supported for VL filters")
 

@@ -60,3 +60,20 @@ def sample(buffer: ReplayBuffer, key: jax.Array, batch_size: int) -> Any:
     slot = jax.random.randint(k_slot, (batch_size,), 0, jnp.maximum(buffer.size, 1))
     stream = jax.random.randint(k_stream, (batch_size,), 0, buffer.streams)
     return jax.tree.map(lambda x: x[slot, stream], buffer.data)
+
+
+def sample_segments(buffer: ReplayBuffer, key: jax.Array, batch_size: int, length: int) -> Any:
+    """``batch_size`` runs of ``length`` consecutive time slots of one stream each (leaves
+    ``[B, length, ...]``), their starts drawn uniformly (with replacement) over the filled part
+    such that the whole run lies in it, oldest to newest, never across the ring's write head.
+
+    A run may still cross an episode end (an auto-reset inside the stream): the transitions
+    say where (the learner cuts there). Needs ``buffer.size >= length`` to be exact; earlier
+    runs would read unwritten slots (the training config keeps ``length <= collect_steps``).
+    """
+    k_slot, k_stream = jax.random.split(key)
+    start = jax.random.randint(k_slot, (batch_size,), 0, jnp.maximum(buffer.size - length + 1, 1))
+    oldest = (buffer.position - buffer.size) % buffer.slots
+    slot = (oldest + start[:, None] + jnp.arange(length)) % buffer.slots  # [B, length]
+    stream = jax.random.randint(k_stream, (batch_size, 1), 0, buffer.streams)
+    return jax.tree.map(lambda x: x[slot, stream], buffer.data)

@@ -17,6 +17,20 @@ twin); a smaller ``w`` counters the min's low bias, which the HJ recursion compo
 - an end whose ``h(s')`` is not finite (physics blow-up) has no usable successor:
   the target is ``y = c h(s)`` (:func:`mjx_hj.hj.hj_target` with ``terminal``).
 
+*Multi-step targets* (``n_step = n > 1``, issue 16's "faster HJ propagation"): the batch is
+``segment_length >= n`` consecutive transitions of one stream
+(:func:`mjx_hj.train.replay.sample_segments`), cut at the first episode end or after ``n``
+steps, ``k*`` (:func:`mjx_hj.hj.multi_step_target`: the one-step target backed up through
+the behaviour's own steps ``k* .. 0``, bootstrapped at ``s_{t+k*+1}``). That is the value of the behaviour's actions followed by the learned
+policy: a lower bound of the optimal value (deterministic dynamics), so with exact critics it
+never exceeds the one-step target. The target is therefore (optimality tightening, He et al.
+2017, ``rho`` = ``n_step_tightening``)::
+
+    y = rho max(y_1, y_n) + (1 - rho) y_n
+
+where the one-step ``y_1`` is low (a critic pessimistic where data is thin), a safe
+behaviour segment lifts it ``n`` steps at a time instead of one backup per target update.
+
 For a *reach* task (``objective="reach"``, :func:`mjx_hj.hj.reach_target`) the ``min``
 becomes a ``max``: ``y = (1 - gamma) c h(s) + gamma max(c h(s), V(s'))``; the rest is the same.
 
@@ -46,7 +60,7 @@ import optax
 from flax import struct
 
 from mjx_hj.safety_filter import pass_through
-from mjx_hj.hj import bellman_target
+from mjx_hj.hj import bellman_target, multi_step_target
 from mjx_hj.networks import Actor, TwinCritic, sample_action
 from mjx_hj.train import replay
 from mjx_hj.train.config import Hyper
@@ -63,6 +77,9 @@ class Transition:
     # a_nom at s_t and s_{t+1}: only kept where the env has pass-through action entries
     nominal: Any = None
     next_nominal: Any = None
+    # 1.0: the episode ended at s_{t+1} for any reason (the time limit too): a multi-step
+    # segment is cut there. Only kept for multi-step targets (segment_length > 1)
+    ended: Any = None
 
 
 @struct.dataclass
@@ -129,24 +146,61 @@ def twin_bootstrap(q: jax.Array, min_weight: jax.Array) -> jax.Array:
     return min_weight * jnp.min(q, -1) + (1.0 - min_weight) * jnp.mean(q, -1)
 
 
-def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (), objective: str = "avoid"):
-    """The three SAC-HJ losses as closures over the networks (brax style)."""
+def first(segments: Transition) -> Transition:
+    """The first transition of each segment (``[B, n, ...] -> [B, ...]``)."""
+    return jax.tree.map(lambda x: x[:, 0], segments)
+
+
+def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (), objective: str = "avoid",
+                segment_length: int = 1):
+    """The three SAC-HJ losses as closures over the networks (brax style).
+
+    ``segment_length > 1``: the critic loss takes segments ``[B, segment_length, ...]`` and
+    backs up through ``hyper.n_step`` of them (the multi-step target)."""
     target_fn = bellman_target(objective)
 
-    def critic_loss(critic_params, state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
-        """Eq. 1 (or its reach form) summed over the twins; returns ``(loss, (q, target))``."""
-        mu, log_std = actor.apply(state.actor_params, batch.next_obs)
+    def bootstrap_value(state: TrainingState, next_obs, next_nominal, hyper: Hyper, key):
+        """``V(s') = twin_bootstrap(Qbar(s', a'))``, ``a' ~ pi(. | s')`` (pass-through from ``a_nom(s')``)."""
+        mu, log_std = actor.apply(state.actor_params, next_obs)
         next_action, _ = sample_action(mu, log_std, key)
-        next_action = pass_through(next_action, batch.next_nominal, passthrough)
-        bootstrap = twin_bootstrap(
-            critic.apply(state.target_critic_params, batch.next_obs, next_action), hyper.twin_min_weight
-        )
-        h, next_h = hyper.cost_scale * batch.h, hyper.cost_scale * batch.next_h
+        next_action = pass_through(next_action, next_nominal, passthrough)
+        return twin_bootstrap(critic.apply(state.target_critic_params, next_obs, next_action), hyper.twin_min_weight)
+
+    def successor_value(state: TrainingState, batch: Transition, hyper: Hyper, key):
+        """``(V(s'), unusable)``: an absorbing end keeps its margin, others bootstrap."""
+        next_h = hyper.cost_scale * batch.next_h
         ended = batch.terminal > 0.5
         known = jnp.isfinite(next_h)
-        next_value = jnp.where(ended, jnp.where(known, next_h, 0.0), bootstrap)
-        target = jax.lax.stop_gradient(target_fn(h, next_value, gamma, ended & ~known))
-        q = critic.apply(critic_params, batch.obs, batch.action)  # [B, 2]
+        bootstrap = bootstrap_value(state, batch.next_obs, batch.next_nominal, hyper, key)
+        return jnp.where(ended, jnp.where(known, next_h, 0.0), bootstrap), ended & ~known
+
+    def one_step_target(state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
+        """Eq. 1 (or its reach form) on transitions ``[B, ...]``."""
+        next_value, unusable = successor_value(state, batch, hyper, key)
+        return target_fn(hyper.cost_scale * batch.h, next_value, gamma, unusable)
+
+    def segment_target(state: TrainingState, segments: Transition, gamma, hyper: Hyper, key):
+        """``rho max(y_1, y_n) + (1 - rho) y_n`` on segments ``[B, n, ...]`` (module docstring)."""
+        k_one, k_stop = jax.random.split(key)
+        one = one_step_target(state, first(segments), gamma, hyper, k_one)
+        cut = (segments.ended > 0.5) | (jnp.arange(segment_length) + 1 >= hyper.n_step)
+        cut = cut.at[:, -1].set(True)
+        stop = jnp.argmax(cut, axis=1)  # the first end, else position n - 1
+        rows = jnp.arange(stop.shape[0])
+        stop_value, stop_unknown = successor_value(state, jax.tree.map(lambda x: x[rows, stop], segments), hyper, k_stop)
+        many = multi_step_target(target_fn, hyper.cost_scale * segments.h, gamma, stop, stop_value, stop_unknown)
+        rho = hyper.n_step_tightening
+        return rho * jnp.maximum(one, many) + (1.0 - rho) * many
+
+    def critic_loss(critic_params, state: TrainingState, batch: Transition, gamma, hyper: Hyper, key):
+        """Eq. 1 (or its reach form, or the multi-step target) summed over the twins; returns
+        ``(loss, (q, target))``."""
+        if segment_length == 1:
+            target, start = one_step_target(state, batch, gamma, hyper, key), batch
+        else:
+            target, start = segment_target(state, batch, gamma, hyper, key), first(batch)
+        target = jax.lax.stop_gradient(target)
+        q = critic.apply(critic_params, start.obs, start.action)  # [B, 2]
         loss = jnp.sum(jnp.mean((q - target[:, None]) ** 2, axis=0))
         return loss, (q, target)
 
@@ -166,9 +220,12 @@ def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
     return critic_loss, actor_loss, alpha_loss
 
 
-def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (), objective: str = "avoid"):
-    """One gradient step: critic, then actor (on the new critic), then alpha, then targets."""
-    critic_loss, actor_loss, alpha_loss = make_losses(actor, critic, passthrough, objective)
+def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (), objective: str = "avoid",
+                segment_length: int = 1):
+    """One gradient step: critic, then actor (on the new critic), then alpha, then targets.
+    ``segment_length > 1``: ``batch`` holds segments ``[B, segment_length, ...]``; the actor
+    trains on their first states."""
+    critic_loss, actor_loss, alpha_loss = make_losses(actor, critic, passthrough, objective, segment_length)
     critic_grad = jax.value_and_grad(critic_loss, has_aux=True)
     actor_grad = jax.value_and_grad(actor_loss, has_aux=True)
     alpha_grad = jax.value_and_grad(alpha_loss)
@@ -178,8 +235,9 @@ def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
         actor_opt, critic_opt, alpha_opt = optimizers(hyper)
         (c_loss, (q, target)), grads = critic_grad(state.critic_params, state, batch, gamma, hyper, k_critic)
         critic_params, critic_opt_state = optimizer_step(critic_opt, grads, state.critic_opt_state, state.critic_params)
+        start = batch if segment_length == 1 else first(batch)
         (a_loss, log_prob), grads = actor_grad(
-            state.actor_params, critic_params, state.log_alpha, batch.obs, k_actor, batch.nominal
+            state.actor_params, critic_params, state.log_alpha, start.obs, k_actor, start.nominal
         )
         actor_params, actor_opt_state = optimizer_step(actor_opt, grads, state.actor_opt_state, state.actor_params)
         al_loss, grads = alpha_grad(state.log_alpha, log_prob, hyper.target_entropy)
@@ -214,18 +272,23 @@ def make_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
 
 def make_learn(actor: Actor, critic: TwinCritic, steps: int, batch_size: int,
                constrain: Callable[[Any], Any] = lambda batch: batch, passthrough: tuple[int, ...] = (),
-               objective: str = "avoid"):
-    """``steps`` gradient steps in a ``lax.scan``, each on a fresh uniform batch.
+               objective: str = "avoid", segment_length: int = 1):
+    """``steps`` gradient steps in a ``lax.scan``, each on a fresh uniform batch (of
+    segments of ``segment_length`` transitions when that is > 1).
 
     ``constrain`` places each sampled batch (e.g. shards it along the data axis so the
     gradient is computed data-parallel and averaged across devices).
     """
-    update = make_update(actor, critic, passthrough, objective)
+    update = make_update(actor, critic, passthrough, objective, segment_length)
 
     def learn(state: TrainingState, buffer: replay.ReplayBuffer, gamma, hyper: Hyper, key):
         def body(state, key):
             k_sample, k_update = jax.random.split(key)
-            batch = constrain(replay.sample(buffer, k_sample, batch_size))
+            if segment_length == 1:
+                batch = replay.sample(buffer, k_sample, batch_size)
+            else:
+                batch = replay.sample_segments(buffer, k_sample, batch_size, segment_length)
+            batch = constrain(batch)
             return update(state, batch, gamma, hyper, k_update)
 
         state, metrics = jax.lax.scan(body, state, jax.random.split(key, steps))

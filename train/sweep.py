@@ -37,6 +37,8 @@ from mjx_hj.train.config import SWEEPABLE, TrainConfig
 from mjx_hj.train.loop import Population, filter_spec, run
 from mjx_hj.trained import TrainedFilter
 
+# Static fields a sweep sets for all its variants from the varied values (no variant's label)
+SHARED_SHAPE = ("segment_length", "restart_pool")
 LEARNING_COLUMNS = ("critic_loss", "actor_loss", "alpha", "gamma", "v_negative_fraction")
 FAIL_CLOSED_COUNTS = ("nonfinite_q_steps", "fallback_steps")  # filter counts the metrics may carry
 
@@ -47,7 +49,7 @@ def parse_value(base: TrainConfig, field: str, text: str) -> Any:
         raise ValueError(f"cannot sweep {field!r}: sweepable fields are {list(SWEEPABLE)}")
     if field == "discount":
         return text
-    if field == "seed":
+    if field in ("seed", "n_step"):
         return int(text)
     return float(text)
 
@@ -60,11 +62,17 @@ def variants(base: TrainConfig, vary: dict[str, Sequence[Any]]) -> list[TrainCon
         if field not in SWEEPABLE:
             raise ValueError(f"cannot sweep {field!r}: sweepable fields are {list(SWEEPABLE)}")
     names = list(vary)
+    if "n_step" in vary and base.segment_length is None:
+        # one program for every member: segments as long as the longest n_step
+        base = dataclasses.replace(base, segment_length=max([base.n_step, *vary["n_step"]]))
+    if "restart_fraction" in vary and base.restart_pool is None:
+        base = dataclasses.replace(base, restart_pool=any(v > 0 for v in [base.restart_fraction, *vary["restart_fraction"]]))
     return [dataclasses.replace(base, **dict(zip(names, combo))) for combo in itertools.product(*vary.values())]
 
 
 def label(config: TrainConfig, base: TrainConfig) -> str:
-    differ = [f.name for f in dataclasses.fields(config) if getattr(config, f.name) != getattr(base, f.name)]
+    differ = [f.name for f in dataclasses.fields(config)
+              if f.name not in SHARED_SHAPE and getattr(config, f.name) != getattr(base, f.name)]
     return ", ".join(f"{name}={getattr(config, name)}" for name in differ) or "base"
 
 
