@@ -15,7 +15,7 @@ the rocks through a rock. Conversely a ray that misses every rock is itself an e
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -155,3 +155,15 @@ class DriftingBoat(ConstrainedEnv):
             perp2 = np.sum(rel**2, -1)[..., None] - along**2
             blocked |= (along > 0) & (perp2 <= c.rock_radius**2)
         return ~(inside | blocked.all(-1))
+
+    def safe_set_agreement(self, value: Callable[[jax.Array], jax.Array], code: Sequence[float],
+                           points: int = 61) -> tuple[float, float, float]:
+        """How well a learned value's ``{V > 0}`` matches :meth:`true_safe` on a ``points x
+        points`` grid in front of the rocks (goal lane 0): ``(agreement, safe recall, unsafe
+        recall)``. ``value`` maps observations ``[M, observation_size]`` to ``[M]``."""
+        xs, ys = np.meshgrid(np.linspace(-1.5, 0.3, points), np.linspace(-1.0, 1.0, points), indexing="ij")
+        position = np.stack([xs, ys], -1).reshape(-1, 2)
+        truth = self.true_safe(position, code)
+        obs = np.concatenate([position, np.zeros((len(position), 1)), np.tile(code, (len(position), 1))], 1)
+        predicted = np.asarray(value(jnp.asarray(obs, jnp.float32))) > 0
+        return float((predicted == truth).mean()), float(predicted[truth].mean()), float((~predicted[~truth]).mean())

@@ -169,19 +169,10 @@ def test_replay_ring_wraps_and_samples_only_filled_slots():
 
 # --- the toy env: learned safe set against the exact one ---------------------------------------
 
-def grid_agreement(env, trained, code):
-    xs, ys = np.meshgrid(np.linspace(-1.5, 0.3, 61), np.linspace(-1.0, 1.0, 61), indexing="ij")
-    position = np.stack([xs, ys], -1).reshape(-1, 2)
-    truth = env.true_safe(position, code)
-    obs = np.concatenate([position, np.zeros((len(position), 1)), np.tile(code, (len(position), 1))], 1)
-    predicted = np.asarray(trained.value(jnp.asarray(obs, jnp.float32))) > 0
-    return (predicted == truth).mean(), predicted[truth].mean(), (~predicted[~truth]).mean()
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("code", [(1.0, 0.0), (0.0, 1.0)])
 def test_toy_learned_safe_set_matches_exact_one(env, toy_filter, code):
-    accuracy, safe_recall, unsafe_recall = grid_agreement(env, toy_filter, code)
+    accuracy, safe_recall, unsafe_recall = env.safe_set_agreement(toy_filter.value, code)
     print(f"code {code}: agreement {accuracy:.3f}, safe {safe_recall:.3f}, unsafe {unsafe_recall:.3f}")
     assert accuracy >= 0.90 and safe_recall >= 0.75 and unsafe_recall >= 0.75
 

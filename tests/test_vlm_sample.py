@@ -50,6 +50,13 @@ def test_oracle_scores_one_on_the_shipped_sample_for_every_technique(tmp_path):
     ours = next(line for line in report.table([tmp_path / t for t in ORACLE_SIZES]).splitlines()
                 if line.startswith("oracle "))
     assert ours.split()[1:] == ["1.000"] * 9
+    # The confusion matrices: one panel per binary technique (single, window), a PNG that opens.
+    png = report.confusion_plot([tmp_path / t for t in ORACLE_SIZES], tmp_path / "plots" / "confusion.png")
+    import matplotlib.image
+
+    assert matplotlib.image.imread(png).shape[:2] == (320, 640)
+    with pytest.raises(ValueError, match="no single or window runs among"):
+        report.confusion_plot([tmp_path / "pairwise"], tmp_path / "none.png")
     # What the sample cannot fill is an error naming what it holds.
     with pytest.raises(ValueError, match=r"holds only 131 windows of 10 frames; ask for --n <= 131"):
         harness.run_eval(SAMPLE, "window", judge, tmp_path / "too_many")  # the paper's 276

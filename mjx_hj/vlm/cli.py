@@ -5,7 +5,7 @@
     mjx-hj vlm-eval ... --backend hf --model-dir DIR [--max-new-tokens 256 --device auto --dtype auto --cache DIR]
     mjx-hj vlm-eval ... --backend classifier --classifier DIR [--allow-trained-trajectories]
     mjx-hj vlm-train-classifier --dataset DIR --out DIR [--labels-from RUN --heldout 0.25 --seed 0]
-    mjx-hj vlm-report DIR [DIR ...]
+    mjx-hj vlm-report DIR [DIR ...] [--plot PNG]
 """
 
 from __future__ import annotations
@@ -62,6 +62,7 @@ def register(commands: Any, bench: Any) -> None:
     c.set_defaults(func=run_train_classifier)
     r = commands.add_parser("vlm-report", help="the paper's VLM table with our runs beside it")
     r.add_argument("dirs", nargs="+", help="vlm-eval --out directories")
+    r.add_argument("--plot", metavar="PNG", help="also draw the single-state and window confusion matrices there")
     r.set_defaults(func=run_report)
 
 
@@ -116,7 +117,9 @@ def run_train_classifier(args: argparse.Namespace) -> int:
 
 
 def run_report(args: argparse.Namespace) -> int:
-    from mjx_hj.vlm.report import table
+    from mjx_hj.vlm.report import confusion_plot, table
 
     print(table(args.dirs))
+    if args.plot:
+        print(f"confusion matrices written to {confusion_plot(args.dirs, args.plot)}")
     return 0

@@ -8,6 +8,9 @@ from typing import Any
 
 from mjx_hj.vlm.metrics import PAPER_BIASED, PAPER_TABLE
 
+# The binary techniques (their metrics carry a confusion matrix) and its cells, truth x answer.
+BINARY_TECHNIQUES = ("single", "window")
+CONFUSION_CELLS = (("fail_as_fail", "fail_as_nonfail"), ("nonfail_as_fail", "nonfail_as_nonfail"))
 COLUMNS = ("S.Acc", "S.Acc_f", "S.Acc_nf", "Pair", "W.Acc", "W.Acc_f", "W.Acc_nf", "Grasp", "Close")
 
 
@@ -73,3 +76,40 @@ def table(dirs: list[str | Path]) -> str:
             lines.append(f"{judge} {technique}: n={m['n']}, parse failures {m['parse_failures']} "
                          f"({_f(m['parse_failure_rate'])}), retries {m['retries']}, request errors {m['request_errors']}")
     return "\n".join(lines)
+
+
+def confusion_plot(dirs: list[str | Path], out: str | Path) -> Path:
+    """One 2 x 2 confusion matrix per (judge, binary technique) of the runs in ``dirs``, side by
+    side in one PNG at ``out`` (rows: the truth, failure / no failure; columns: the judge's
+    answer; an unparsed answer counts as the wrong one). Returns the path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    panels = [(judge, technique, res["metrics"]["confusion"]) for judge, runs in load_results(dirs).items()
+              for technique, res in sorted(runs.items()) if technique in BINARY_TECHNIQUES]
+    if not panels:
+        raise ValueError(f"no {' or '.join(BINARY_TECHNIQUES)} runs among {[str(d) for d in dirs]}: "
+                         "nothing to draw a confusion matrix of")
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 3.2), squeeze=False)
+    for ax, (judge, technique, confusion) in zip(axes[0], panels):
+        counts = np.array([[confusion[cell] for cell in row] for row in CONFUSION_CELLS], float)
+        shares = counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)  # per true class
+        ax.imshow(shares, vmin=0, vmax=1, cmap="Blues")
+        for i in range(2):
+            for j in range(2):
+                ax.text(j, i, f"{int(counts[i, j])}\n{shares[i, j]:.2f}", ha="center", va="center",
+                        color="white" if shares[i, j] > 0.5 else "black")
+        ax.set_xticks([0, 1], ["failure", "no failure"])
+        ax.set_yticks([0, 1], ["failure", "no failure"])
+        ax.set_xlabel("judge's answer")
+        ax.set_ylabel("truth")
+        ax.set_title(f"{judge}\n{technique}", fontsize=9)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
