@@ -251,7 +251,7 @@ def test_unknown_spec_lists_accepted(spec):
 
 
 def test_bad_directories_are_clear_errors(tiny_dirs, tmp_path, no_network):
-    with pytest.raises(ValueError, match="needs a directory"):
+    with pytest.raises(ValueError, match="none given"):
         make_encoder("hf:")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         make_encoder(f"hf:{tmp_path / 'nowhere'}")

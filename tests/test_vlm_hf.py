@@ -116,7 +116,7 @@ def test_bad_model_directories_are_one_line_errors_naming_them(model_dir, tmp_pa
         return err
 
     missing = tmp_path / "no-such-model"
-    assert f"--model-dir '{missing}' does not exist or is not a directory" in error(["--model-dir", str(missing)])
+    assert f"--model-dir '{missing}' does not exist" in error(["--model-dir", str(missing)])
     assert "needs --model-dir DIR" in error([])
     empty = tmp_path / "empty"
     empty.mkdir()

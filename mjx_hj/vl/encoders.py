@@ -323,32 +323,35 @@ def directory_hash(directory: str) -> str:
     return digest.hexdigest()
 
 
-def read_model_type(directory: str) -> str:
-    """``model_type`` of ``directory/config.json`` (one of HF_MODEL_TYPES), read without
-    transformers so a wrong directory fails before torch is imported."""
+def read_model_type(directory: str, label: str = "hf encoder directory",
+                    accepted: tuple[str, ...] | None = HF_MODEL_TYPES) -> str:
+    """``model_type`` of a saved transformers model in ``directory`` (``config.json`` and weights),
+    read without transformers so a wrong directory fails before torch is imported. ``label`` names
+    the directory in the errors (the option it came from); ``accepted``: the model types allowed
+    (None: any). One check for every local model: the hf encoders and the hf VLM judge."""
     if not directory:
-        raise ValueError("hf: spec needs a directory: hf:<local directory>")
+        raise ValueError(f"{label}: none given (hf:<local directory>)")
     if not os.path.exists(directory):
-        raise FileNotFoundError(f"hf encoder directory does not exist: {directory}")
+        raise FileNotFoundError(f"{label} {str(directory)!r} does not exist")
     if not os.path.isdir(directory):
-        raise NotADirectoryError(f"hf encoder path is not a directory: {directory}")
+        raise NotADirectoryError(f"{label} {str(directory)!r} is not a directory")
     config_path = os.path.join(directory, "config.json")
     if not os.path.isfile(config_path):
-        raise FileNotFoundError(f"hf encoder directory has no config.json: {config_path}")
+        raise FileNotFoundError(f"{label} {str(directory)!r} is not a transformers model: it has no config.json")
     try:
         with open(config_path) as f:
             config = json.load(f)
     except json.JSONDecodeError as err:
         raise ValueError(f"{config_path} is not valid JSON: {err}") from err
     model_type = config.get("model_type") if isinstance(config, dict) else None
-    if model_type not in HF_MODEL_TYPES:
+    if accepted is None and not (isinstance(model_type, str) and model_type):
+        raise ValueError(f"{config_path} has no model_type: {label} {str(directory)!r} is not a transformers model")
+    if accepted is not None and model_type not in accepted:
         raise ValueError(
-            f"{config_path}: model_type={model_type!r} is not supported; accepted: {', '.join(HF_MODEL_TYPES)}"
+            f"{config_path}: model_type={model_type!r} is not supported; accepted: {', '.join(accepted)}"
         )
     if not any(n.endswith(_WEIGHT_SUFFIXES) for n in os.listdir(directory)):
-        raise FileNotFoundError(
-            f"hf encoder directory has no weights (*.safetensors or *.bin): {directory}"
-        )
+        raise FileNotFoundError(f"{label} {str(directory)!r} has no weights (*.safetensors or *.bin)")
     return model_type
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
 import threading
 from pathlib import Path
 from typing import Any
@@ -17,26 +15,16 @@ DTYPES: tuple[str, ...] = ("auto", "float32", "bfloat16", "float16")
 
 
 def check_model_dir(directory: str | Path | None) -> Path:
-    """``directory`` if it looks like a saved transformers model (config.json with a model_type,
-    weights); else a ValueError naming it and what is missing. Checked before torch is imported."""
+    """``directory`` if it holds a saved transformers model (any model_type; the encoders'
+    check, :func:`mjx_hj.vl.encoders.read_model_type`); else an error naming it and what is
+    missing. Checked before torch is imported."""
     if not directory:
         raise ValueError("the hf backend needs --model-dir DIR (a local transformers VLM directory, e.g. "
                          "Qwen2.5-VL-7B-Instruct downloaded beforehand)")
-    d = Path(directory)
-    if not d.is_dir():
-        raise ValueError(f"--model-dir {str(d)!r} does not exist or is not a directory")
-    config = d / "config.json"
-    if not config.is_file():
-        raise ValueError(f"--model-dir {str(d)!r} is not a transformers model: it has no config.json")
-    try:
-        model_type = json.loads(config.read_text()).get("model_type")
-    except (ValueError, AttributeError) as err:
-        raise ValueError(f"{config} is not a JSON object with model_type ({err})") from None
-    if not model_type:
-        raise ValueError(f"{config} has no model_type: --model-dir {str(d)!r} is not a transformers model")
-    if not any(n.endswith((".safetensors", ".bin")) for n in os.listdir(d)):
-        raise ValueError(f"--model-dir {str(d)!r} has no weights (*.safetensors or *.bin)")
-    return d
+    from mjx_hj.vl.encoders import read_model_type
+
+    read_model_type(str(directory), label="--model-dir", accepted=None)
+    return Path(directory)
 
 
 class HFJudge:
