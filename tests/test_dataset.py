@@ -66,11 +66,13 @@ def test_resume_skips_finished_and_rebuilds_the_same(built, tmp_path):
     shutil.copytree(out, copy)
     victim = copy / "trajectories" / "traj_000001"
     before = (victim / "data.csv").read_text()
+    videos = {p.name: p.read_bytes() for p in (victim / "videos").iterdir()}
     shutil.rmtree(victim)
     kept = (copy / "trajectories" / "traj_000000" / "metadata.json").stat().st_mtime_ns
-    report = b.build(CONFIG, copy)  # same program: no new compile
+    report = b.build(CONFIG, copy, workers=2)  # same program: no new compile; a pool of 2 renderers
     assert (report.built, report.skipped) == (1, 2)
     assert (victim / "data.csv").read_text() == before  # same seed, same trajectory
+    assert {p.name: p.read_bytes() for p in (victim / "videos").iterdir()} == videos  # any worker count
     assert (copy / "trajectories" / "traj_000000" / "metadata.json").stat().st_mtime_ns == kept
     with pytest.raises(ValueError, match="other settings"):
         b.build(b.DatasetConfig(**{**CONFIG.as_json(), "cameras": ("agentview",), "seed": 1}), copy)

@@ -34,7 +34,7 @@ import shutil
 import time
 import types
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -47,6 +47,9 @@ from mjx_hj.dataset.scene import DEFAULT_DISTRACTORS, LAYOUT_FAMILIES, RECEPTACL
 from mjx_hj.envs import render
 from mjx_hj.envs.manipulation import PickPlaceGains, pick_place_action, quat_yaw
 from mjx_hj.envs.objects import BLOCK_HALF
+
+if TYPE_CHECKING:
+    from mjx_hj.envs.views import ViewPool
 
 FORMAT_VERSION = 1
 INSTRUCTION = "put the red block in the goal region"
@@ -323,8 +326,9 @@ def diagnostic_frames(frames: np.ndarray, captions: list[list[str]]) -> np.ndarr
 
 
 def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index: int, result: dict[str, Any],
-                     renderer: render.StateRenderer | None) -> dict[str, Any]:
-    """Write trajectory ``index`` (host arrays of one batch member) atomically; returns its metadata."""
+                     views: "ViewPool | None") -> dict[str, Any]:
+    """Write trajectory ``index`` (host arrays of one batch member) atomically; returns its metadata.
+    ``views`` renders the config's cameras (None: no cameras)."""
     length = int(result["length"])
     rec = {k: np.asarray(v) for k, v in result["records"].items()}
     rows = table(env, rec, length)
@@ -379,8 +383,9 @@ def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
         (tmp / "videos").mkdir()
         captions = (diagnostic_captions(env.object_names, env.obstacle_names, rec, length, designated)
                     if config.diagnostic else None)
-        for cam in config.cameras:
-            frames = render.render_rollout(env.mj_model, states, cam, config.size, config.size, renderer=renderer)
+        every_view = views.render(states)  # [T, cameras, H, W, 3], all cameras in one pass
+        for k, cam in enumerate(config.cameras):
+            frames = every_view[:, k]
             write_mp4(frames, tmp / "videos" / f"{cam}.mp4", fps=config.fps)
             if captions is not None:
                 write_mp4(diagnostic_frames(frames, captions), tmp / "videos" / f"{cam}{DIAGNOSTIC_SUFFIX}.mp4", fps=config.fps)
@@ -444,16 +449,22 @@ def check_config(out: Path, config: DatasetConfig) -> None:
 
 
 def build(config: DatasetConfig, out: str | os.PathLike,
-          progress: Callable[[dict[str, Any]], None] | None = None) -> BuildReport:
-    """Build (or resume) the dataset in ``out``; returns what was built and skipped."""
+          progress: Callable[[dict[str, Any]], None] | None = None, workers: int = 0) -> BuildReport:
+    """Build (or resume) the dataset in ``out``; returns what was built and skipped.
+
+    ``workers``: render processes for the videos (:class:`~mjx_hj.envs.views.ViewPool`; 0 draws
+    in this process). Not part of the dataset's identity: any count writes the same bytes."""
     out = Path(out)
     env = scene_for(config.scene_config())  # checks the family and distractor names
     out.mkdir(parents=True, exist_ok=True)
     check_config(out, config)
     (out / TRAJ_DIR).mkdir(exist_ok=True)
+    views = None
     if config.cameras:
-        render.require_renderer()
-    renderer = render.StateRenderer() if config.cameras else None
+        from mjx_hj.envs.views import ViewPool
+
+        # the videos keep the model's anti-aliasing (multisamples None), as render_rollout's do
+        views = ViewPool(env.mj_model, config.cameras, config.size, config.size, workers=workers, multisamples=None)
     program = trajectory_program(config)
     B = config.num_envs
     chunks = math.ceil(config.trajectories / B)
@@ -473,7 +484,7 @@ def build(config: DatasetConfig, out: str | os.PathLike,
                 compile_s = time.perf_counter() - start
             for i in todo:
                 member = jax.tree_util.tree_map(lambda x: x[i - c * B], result)
-                write_trajectory(out, config, env, i, member, renderer)
+                write_trajectory(out, config, env, i, member, views)
             if built:
                 steady_built += len(todo)
                 steady_s += time.perf_counter() - start
@@ -486,8 +497,8 @@ def build(config: DatasetConfig, out: str | os.PathLike,
                 progress({"done": done, "of": config.trajectories, "built": built, "rate": rate,
                           "eta_s": (config.trajectories - done) / rate if rate else float("inf")})
     finally:
-        if renderer is not None:
-            renderer.close()
+        if views is not None:
+            views.close()
     metas = [read_metadata(out / TRAJ_DIR / traj_name(i) / "metadata.json") for i in range(config.trajectories)
              if is_finished(out, i)]
     write_index(out, metas)

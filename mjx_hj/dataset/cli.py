@@ -42,6 +42,8 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--distractors", nargs="*", default=list(d.distractors), help="catalogue objects as distractors")
     b.add_argument("--designation", default=d.designation, choices=list(DESIGNATIONS),
                    help="which obstacles the constraint names: those nearest the transport path, or a random set")
+    b.add_argument("--workers", type=int, default=0,
+                   help="render processes for the videos (0: draw in this process); the same bytes for any count")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=run_build)
     c = sub.add_parser("check", help="counts, rows vs video frames, labels vs distances")
@@ -68,7 +70,7 @@ def run_build(args: argparse.Namespace) -> int:
             print(f"dataset build: {info['done']}/{info['of']} trajectories, {info['rate']:.2f} trajectories/s, "
                   f"ETA {info['eta_s']:.0f} s", file=sys.stderr, flush=True)
 
-    report = build(config, out, progress=progress)
+    report = build(config, out, progress=progress, workers=args.workers)
     rate = f"{report.built / report.seconds:.2f} trajectories/s" if report.seconds else "nothing new"
     steady = f", {report.steady_rate:.2f} trajectories/s after it" if report.steady_s else ""
     print(f"dataset {out}: built {report.built}, kept {report.skipped} from before; {rate} in all "
