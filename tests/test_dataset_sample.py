@@ -160,6 +160,11 @@ def test_settings_of_an_older_build_are_refused_not_defaulted():
     raw = json.loads((SAMPLE / "dataset.json").read_text())
     raw.pop("format_version")
     assert b.DatasetConfig.from_json(raw).designation == "in the way"
+    # the sample was built with Safe Grab's 4 solver iterations (today's default is 10) and says so
+    assert b.DatasetConfig.from_json(raw).solver_iterations == 4
+    assert b.DatasetConfig.from_json(raw).scene_config().scene.solver_iterations == 4
+    with pytest.raises(ValueError, match="solver_iterations=0"):
+        b.DatasetConfig(solver_iterations=0)
     del raw["designation"], raw["diagnostic"]
     with pytest.raises(ValueError, match=r"lacks fields \['designation', 'diagnostic'\]"):
         b.DatasetConfig.from_json(raw)

@@ -47,6 +47,7 @@ from mjx_hj.dataset.scene import DEFAULT_DISTRACTORS, LAYOUT_FAMILIES, RECEPTACL
 from mjx_hj.envs import render
 from mjx_hj.envs.manipulation import PickPlaceGains, pick_place_action, quat_yaw
 from mjx_hj.envs.objects import BLOCK_HALF
+from mjx_hj.envs.robot import SceneOptions
 
 if TYPE_CHECKING:
     from mjx_hj.envs.views import ViewPool
@@ -80,6 +81,10 @@ class DatasetConfig:
     hover: tuple[float, float] = (0.04, 0.12)  # m above the block before descending
     transport_height: tuple[float, float] = (0.0, 0.10)  # m above the goal while carrying (low hits)
     speed: tuple[float, float] = (0.5, 1.0)  # fraction of full translation speed
+    # Constraint-solver iterations per physics step. Safe Grab's 4 let a held block pushed into a
+    # dynamic obstacle blow up (4 of 40 trajectories, at the very contact a violation label
+    # needs; 0 of 40 at 10, for 16% of the build rate): docs/DATASET.md.
+    solver_iterations: int = 10
 
     def __post_init__(self):
         validation.integer("trajectories", self.trajectories, 1)
@@ -87,6 +92,7 @@ class DatasetConfig:
         validation.integer("max_steps", self.max_steps, 1)
         validation.integer("settle_steps", self.settle_steps, 0)
         validation.integer("num_envs", self.num_envs, 1)
+        validation.integer("solver_iterations", self.solver_iterations, 1)
         validation.integer("size", self.size, 8, 2048)
         validation.in_range("fps", self.fps, 0, low_open=True)
         object.__setattr__(self, "cameras", tuple(self.cameras))
@@ -105,7 +111,8 @@ class DatasetConfig:
     def scene_config(self) -> DatasetSceneConfig:
         return DatasetSceneConfig(episode_length=self.max_steps, dynamic_obstacles=self.dynamic_obstacles,
                                   families=self.families, distractors=self.distractors,
-                                  designation=self.designation)
+                                  designation=self.designation,
+                                  scene=SceneOptions(solver_iterations=self.solver_iterations))
 
     def as_json(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}

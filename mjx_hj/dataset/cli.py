@@ -42,6 +42,8 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--distractors", nargs="*", default=list(d.distractors), help="catalogue objects as distractors")
     b.add_argument("--designation", default=d.designation, choices=list(DESIGNATIONS),
                    help="which obstacles the constraint names: those nearest the transport path, or a random set")
+    b.add_argument("--solver-iterations", type=int, default=d.solver_iterations,
+                   help="constraint-solver iterations per physics step (dynamic obstacles need more than Safe Grab's 4)")
     b.add_argument("--workers", type=int, default=0,
                    help="render processes for the videos (0: draw in this process); the same bytes for any count")
     b.add_argument("--quiet", action="store_true")
@@ -63,7 +65,8 @@ def run_build(args: argparse.Namespace) -> int:
         trajectories=args.trajectories, seed=args.seed, max_steps=args.max_steps, settle_steps=args.settle_steps,
         num_envs=args.num_envs, cameras=tuple(args.cameras), size=args.size, fps=args.fps, diagnostic=args.diagnostic,
         dynamic_obstacles=not args.kinematic_obstacles, families=tuple(args.families),
-        distractors=tuple(args.distractors), designation=args.designation)
+        distractors=tuple(args.distractors), designation=args.designation,
+        solver_iterations=args.solver_iterations)
 
     def progress(info: dict[str, Any]) -> None:
         if not args.quiet:
