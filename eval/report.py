@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from mjx_hj import outputs
 from mjx_hj.hardware import hardware_info, package_versions
 
 METRICS = ("SR", "CR", "OC", "IR")
@@ -556,8 +557,4 @@ def plot_h_over_time(
     ax.set_title(title + ("  (dots: filter intervened)" if title else "dots: filter intervened"))
     ax.legend(fontsize=7, ncol=2, loc="best")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return outputs.save_figure(fig, path, dpi=110)

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mjx_hj import outputs
+
 HISTORY_FILE = "history.jsonl"
 PANELS = (
     ("critic_loss", "critic loss (Eq. 1)", True),
@@ -83,8 +85,4 @@ def plot(history: list[dict], out: str | os.PathLike, title: str = "") -> Path:
             ax.set_yscale("log")
     if title:
         fig.suptitle(title, fontsize=10)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return outputs.save_figure(fig, out, dpi=90)

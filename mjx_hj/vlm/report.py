@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from mjx_hj import outputs
 from mjx_hj.vlm.metrics import PAPER_BIASED, PAPER_TABLE
 
 # The binary techniques (their metrics carry a confusion matrix) and its cells, truth x answer.
@@ -108,8 +109,4 @@ def confusion_plot(dirs: list[str | Path], out: str | Path) -> Path:
         ax.set_ylabel("truth")
         ax.set_title(f"{judge}\n{technique}", fontsize=9)
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return outputs.save_figure(fig, out, dpi=100)
