@@ -253,10 +253,10 @@ def reset_where_done(env: Env, state: State, rng: jax.Array) -> State:
 
     ``state`` and ``rng`` carry a leading batch axis.
     """
-    fresh = jax.vmap(env.reset)(rng)
+    return where_envs(state.done > 0.5, jax.vmap(env.reset)(rng), state)
 
-    def pick(new, old):
-        mask = state.done.reshape(state.done.shape + (1,) * (old.ndim - state.done.ndim))
-        return jnp.where(mask > 0.5, new, old)
 
-    return jax.tree_util.tree_map(pick, fresh, state)
+def where_envs(mask: jax.Array, new: Any, old: Any) -> Any:
+    """Per env of a batch (leading axis of every leaf): ``new`` where ``mask`` ``[N]``, else ``old``."""
+    return jax.tree_util.tree_map(
+        lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (b.ndim - mask.ndim)), a, b), new, old)

@@ -54,7 +54,7 @@ from jax.sharding import PartitionSpec as P
 from mjx_hj import outputs, validation
 from mjx_hj.errors import NonFiniteError
 from mjx_hj.safety_filter import pass_through
-from mjx_hj.envs.base import ConstrainedEnv, Env, State, Wrapper, reset_where_done
+from mjx_hj.envs.base import ConstrainedEnv, Env, State, Wrapper, reset_where_done, where_envs
 from mjx_hj.envs.wrappers import WithConstraint
 from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
 from mjx_hj.train import replay
@@ -366,7 +366,7 @@ def refresh_restart_pool(pool: State, state: State, key: jax.Array) -> State:
     that state is a running one (not an episode's end) with finite margin and observation."""
     running = (state.done < 0.5) & jnp.isfinite(state.h) & jnp.all(jnp.isfinite(state.obs), axis=-1)
     take = running & (jax.random.uniform(jax.random.fold_in(key, 0), running.shape) < RESTART_POOL_RATE)
-    return _where_envs(take, state, pool)
+    return where_envs(take, state, pool)
 
 
 def restart_from_pool(fresh: State, ended: jax.Array, pool: State, fraction: jax.Array,
@@ -380,12 +380,7 @@ def restart_from_pool(fresh: State, ended: jax.Array, pool: State, fraction: jax
     use = ended & (jax.random.uniform(jax.random.fold_in(key, 1), (n,)) < fraction)
     source = jax.random.randint(jax.random.fold_in(key, 2), (n,), 0, n)
     picked = jax.tree.map(lambda x: x[source], pool)
-    return _where_envs(use, picked, fresh), use
-
-
-def _where_envs(mask: jax.Array, new: State, old: State) -> State:
-    """Per env (leading axis): ``new`` where ``mask``, else ``old``."""
-    return jax.tree.map(lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+    return where_envs(use, picked, fresh), use
 
 
 _PROGRAMS: dict[tuple, Program] = {}
