@@ -177,15 +177,17 @@ class SafeGrab(AvoidTask):
     def failure_margin(self, d: mjx.Data, code: jax.Array, held: jax.Array) -> jax.Array:
         return self.margin(self.object_distances(d, held), code)
 
-    def in_goal(self, d: mjx.Data) -> jax.Array:
+    def block_over_goal(self, d: mjx.Data, margin: float = 0.0) -> jax.Array:
+        """The block's centre over the goal square grown by ``margin`` (m) on each side."""
         block = d.xpos[self._block_body]
-        inside = jnp.all(jnp.abs(block[:2] - self.goal_pos(d)[:2]) < self.config.goal_half)
-        return inside & (block[2] < BLOCK_HALF + 0.01)
+        return jnp.all(jnp.abs(block[:2] - self.goal_pos(d)[:2]) < self.config.goal_half + margin)
+
+    def in_goal(self, d: mjx.Data) -> jax.Array:
+        return self.block_over_goal(d) & (d.xpos[self._block_body][2] < BLOCK_HALF + 0.01)
 
     def near_goal(self, state: State) -> jax.Array:
         """The block within 5 cm of the goal region (held or not): the descent and release."""
-        block = state.data["physics"].xpos[self._block_body]
-        return jnp.all(jnp.abs(block[:2] - self.goal_pos(state.data["physics"])[:2]) < self.config.goal_half + 0.05)
+        return self.block_over_goal(state.data["physics"], margin=0.05)
 
     def observe(self, d: mjx.Data, code: jax.Array) -> jax.Array:
         return jnp.concatenate([self.robot_state(d), self.object_poses(d), self.block_pose(d), self.goal_pos(d), code])
