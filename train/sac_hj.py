@@ -183,9 +183,9 @@ def make_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] =
         """``rho max(y_1, y_n) + (1 - rho) y_n`` on segments ``[B, n, ...]`` (module docstring)."""
         k_one, k_stop = jax.random.split(key)
         one = one_step_target(state, first(segments), gamma, hyper, k_one)
+        # n_step <= segment_length (TrainConfig), so every row has a cut: the first end, else n - 1
         cut = (segments.ended > 0.5) | (jnp.arange(segment_length) + 1 >= hyper.n_step)
-        cut = cut.at[:, -1].set(True)
-        stop = jnp.argmax(cut, axis=1)  # the first end, else position n - 1
+        stop = jnp.argmax(cut, axis=1)
         rows = jnp.arange(stop.shape[0])
         stop_value, stop_unknown = successor_value(state, jax.tree.map(lambda x: x[rows, stop], segments), hyper, k_stop)
         many = multi_step_target(target_fn, hyper.cost_scale * segments.h, gamma, stop, stop_value, stop_unknown)
