@@ -132,14 +132,21 @@ def test_diagnostic_overlay_draws_the_labels_deterministically():
 
 def test_constraint_names_the_obstacles_in_the_way():
     """"in the way" names as many obstacles as the drawn set, those nearest the block-to-goal
-    segment; "random" keeps the drawn set; an unknown designation is refused by name."""
+    segment; "tall in the way" those nearest once each gap is less HEIGHT_WEIGHT x height (so a
+    tall bottle beats a flat book at equal gap); "random" keeps the drawn set; an unknown
+    designation is refused by name."""
     import jax
     import jax.numpy as jnp
 
-    from mjx_hj.dataset.scene import DatasetScene, DatasetSceneConfig
+    from mjx_hj.dataset.scene import HEIGHT_WEIGHT, DatasetScene, DatasetSceneConfig
 
     env = DatasetScene(DatasetSceneConfig(distractors=()))
     rnd = DatasetScene(DatasetSceneConfig(distractors=(), designation="random"))
+    tall = DatasetScene(DatasetSceneConfig(distractors=(), designation="tall in the way"))
+    heights = np.asarray([s.height for s in tall.specs])
+    names = [s.name for s in tall.specs]
+    assert heights[names.index("wine bottle")] > heights[names.index("milk box")] > heights[names.index("black book")]
+    differ = 0
     for seed, family, drawn in ((0, 0, (0, 1, 0)), (1, 1, (1, 0, 1)), (2, 2, (0, 0, 1)), (3, 3, (1, 1, 0))):
         key, fam, drawn = jax.random.PRNGKey(seed), jnp.asarray(family), jnp.asarray(drawn, jnp.float32)
         gaps = np.asarray(env.path_gaps(key, fam))
@@ -148,6 +155,13 @@ def test_constraint_names_the_obstacles_in_the_way():
         assert code.sum() == k
         assert set(np.nonzero(code)[0]) == set(np.argsort(gaps)[:k])
         np.testing.assert_array_equal(np.asarray(rnd.designate(key, fam, drawn)), drawn)
+        tall_code = np.asarray(tall.designate(key, fam, drawn))
+        assert set(np.nonzero(tall_code)[0]) == set(np.argsort(gaps - HEIGHT_WEIGHT * heights)[:k])
+    # the two rules disagree somewhere among a few scenes (else the new rule would be a no-op)
+    for seed in range(40):
+        key, fam, one = jax.random.PRNGKey(100 + seed), jnp.asarray(seed % 4), jnp.asarray((1.0, 0.0, 0.0))
+        differ += int(np.any(np.asarray(env.designate(key, fam, one)) != np.asarray(tall.designate(key, fam, one))))
+    assert differ > 0
     with pytest.raises(ValueError, match="unknown designation 'nearest'; accepted designations"):
         DatasetScene(DatasetSceneConfig(designation="nearest"))
 

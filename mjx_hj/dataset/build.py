@@ -75,7 +75,7 @@ class DatasetConfig:
     dynamic_obstacles: bool = True
     families: tuple[str, ...] = LAYOUT_FAMILIES
     distractors: tuple[str, ...] = DEFAULT_DISTRACTORS
-    designation: str = "in the way"  # which obstacles the constraint names (scene.DESIGNATIONS)
+    designation: str = "tall in the way"  # which obstacles the constraint names (scene.DESIGNATIONS)
     # Per-trajectory perturbations of the scripted nominal, drawn uniformly in these ranges.
     noise_std: tuple[float, float] = (0.0, 0.15)  # Gaussian noise on the translation command
     hover: tuple[float, float] = (0.04, 0.12)  # m above the block before descending

@@ -41,7 +41,8 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--families", nargs="*", default=list(d.families), help=f"layout families of {list(LAYOUT_FAMILIES)}")
     b.add_argument("--distractors", nargs="*", default=list(d.distractors), help="catalogue objects as distractors")
     b.add_argument("--designation", default=d.designation, choices=list(DESIGNATIONS),
-                   help="which obstacles the constraint names: those nearest the transport path, or a random set")
+                   help="which obstacles the constraint names: those nearest the transport path, the same with tall "
+                        "ones counted nearer (HEIGHT_WEIGHT), or a random set")
     b.add_argument("--solver-iterations", type=int, default=d.solver_iterations,
                    help="constraint-solver iterations per physics step (dynamic obstacles need more than Safe Grab's 4)")
     b.add_argument("--workers", type=int, default=0,

@@ -12,7 +12,7 @@ nominal, step, grasp latch and failure margin), with these changes for the traje
   keep ``min_gap`` apart is used (candidate 0 when none does), so physical objects never start
   interpenetrating;
 - **designation** (``designate``): the constraint names as many obstacles as a drawn constraint
-  set does, by default those nearest the block-to-goal segment (``DESIGNATIONS``);
+  set does, by default those nearest the block-to-goal segment with tall ones counted nearer (``DESIGNATIONS``);
 - **distractors**: unseen objects of the encoder's catalogue (``mjx_hj.vl.catalogue``: e.g. a
   moka pot, a blue mug), kinematic and collision-free (mocap ghosts), placed anywhere on the
   table (cheap: they add no contact pairs);
@@ -46,8 +46,14 @@ LAYOUT_FAMILIES: tuple[str, ...] = ("transport path", "around source", "around g
 # Which obstacles a trajectory's constraint names: "in the way" (the default) the one or two
 # (as many as a drawn constraint set names) whose footprints come nearest the straight
 # block-to-goal transport segment, the nominal's path, so the constraint is about the
-# obstacles it is likely to hit (the paper's safety-critical scenes); "random" the drawn set.
-DESIGNATIONS: tuple[str, ...] = ("in the way", "random")
+# obstacles it is likely to hit (the paper's safety-critical scenes); "tall in the way" ranks
+# by the same gap less HEIGHT_WEIGHT x the obstacle's height (a tall object reaches up into the
+# carried block's and the hand's path and topples, so it is hit from further off the segment);
+# "random" the drawn set.
+DESIGNATIONS: tuple[str, ...] = ("in the way", "tall in the way", "random")
+# m of path gap per m of height: fitted on seed 0's 50 rollouts, checked on held-out seeds
+# (docs/DATASET.md, "Designation").
+HEIGHT_WEIGHT = 0.2
 # Distractors: catalogue objects the filters never trained on (non-sphere types: footprints are
 # rectangles or discs).
 DEFAULT_DISTRACTORS: tuple[str, ...] = ("moka pot", "blue mug")
@@ -69,7 +75,7 @@ class DatasetSceneConfig(SafeGrabConfig):
     families: tuple[str, ...] = LAYOUT_FAMILIES
     min_gap: float = 0.01  # m between footprints at reset
     ring_gap: tuple[float, float] = (0.02, 0.06)  # m between the block (or goal) and a ring object
-    designation: str = "in the way"  # one of DESIGNATIONS
+    designation: str = "tall in the way"  # one of DESIGNATIONS
 
 
 def distractor_spec(name: str) -> ObjectSpec:
@@ -251,11 +257,14 @@ class DatasetScene(SafeGrab):
     def designate(self, rng: jax.Array, family: jax.Array, drawn: jax.Array) -> jax.Array:
         """The constraint code of the scene ``(rng, family)`` from a drawn constraint set:
         ``designation`` "random" keeps it; "in the way" names as many obstacles as it does,
-        those nearest the transport segment (``path_gaps``)."""
+        those nearest the transport segment (``path_gaps``); "tall in the way" those with the
+        smallest ``path_gaps - HEIGHT_WEIGHT * height``."""
         if self.config.designation == "random":
             return drawn
-        gaps = self.path_gaps(rng, family)
-        rank = jnp.argsort(jnp.argsort(gaps))
+        score = self.path_gaps(rng, family)
+        if self.config.designation == "tall in the way":
+            score = score - HEIGHT_WEIGHT * jnp.asarray([s.height for s in self.specs])
+        rank = jnp.argsort(jnp.argsort(score))
         return (rank < jnp.sum(drawn > 0.5)).astype(jnp.float32)
 
     def reset_with_layout(self, rng: jax.Array, code: jax.Array, family: jax.Array) -> State:
