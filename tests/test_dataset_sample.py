@@ -140,9 +140,10 @@ def test_constraint_names_the_obstacles_in_the_way():
 
     from mjx_hj.dataset.scene import HEIGHT_WEIGHT, DatasetScene, DatasetSceneConfig
 
-    env = DatasetScene(DatasetSceneConfig(distractors=()))
+    env = DatasetScene(DatasetSceneConfig(distractors=(), designation="in the way"))
     rnd = DatasetScene(DatasetSceneConfig(distractors=(), designation="random"))
-    tall = DatasetScene(DatasetSceneConfig(distractors=(), designation="tall in the way"))
+    tall = DatasetScene(DatasetSceneConfig(distractors=()))  # the default
+    assert tall.config.designation == "tall in the way"
     heights = np.asarray([s.height for s in tall.specs])
     names = [s.name for s in tall.specs]
     assert heights[names.index("wine bottle")] > heights[names.index("milk box")] > heights[names.index("black book")]
