@@ -3,6 +3,7 @@ its files and columns, labels on constructed states, resume, `dataset check`, ba
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -76,6 +77,25 @@ def test_resume_skips_finished_and_rebuilds_the_same(built, tmp_path):
     assert (copy / "trajectories" / "traj_000000" / "metadata.json").stat().st_mtime_ns == kept
     with pytest.raises(ValueError, match="other settings"):
         b.build(b.DatasetConfig(**{**CONFIG.as_json(), "cameras": ("agentview",), "seed": 1}), copy)
+
+
+def test_chunked_and_refill_rollouts_agree(built, tmp_path):
+    """The two rollouts run one definition of a trajectory: the chunked build of CONFIG names the
+    same scenes, constraints and perturbations as the (default) refill build, its states agree
+    to rounding over these few steps, and it passes `dataset check`."""
+    out, _ = built
+    chunked = dataclasses.replace(CONFIG, rollout="chunked", cameras=())
+    assert CONFIG.rollout == "refill"
+    b.build(chunked, tmp_path / "chunked")
+    assert chk.check(tmp_path / "chunked").ok
+    for i in range(CONFIG.trajectories):
+        a, c = dataset.open(out)[i], dataset.open(tmp_path / "chunked")[i]
+        for key in ("constraint", "layout_family", "initial_positions", "perturbation", "length"):
+            assert a.metadata[key] == c.metadata[key], key
+        for column in ("q0", "ee_x", "red_block_x", "dist_milk_box"):
+            np.testing.assert_allclose(a.columns[column], c.columns[column], atol=1e-5)
+    with pytest.raises(ValueError, match="unknown rollout 'batched'; accepted rollouts"):
+        b.DatasetConfig(rollout="batched")
 
 
 def test_check_catches_truncated_csv_and_video(built, tmp_path, capsys):

@@ -6,7 +6,10 @@ steps with the gripper open and no motion, then at most ``max_steps`` control st
 Grab's scripted pick-and-place with per-trajectory perturbations (Gaussian action noise,
 approach hover height, transport height, speed), which ignores the constraint; the episode ends
 early on task completion (or a physics blow-up). Physics, nominal and labels run in one jitted,
-vmapped program per chunk of ``num_envs`` trajectories.
+vmapped scan over ``num_envs`` lanes: by default (``rollout="refill"``) each lane takes the next
+missing trajectory as soon as its own is complete (checked every ``REFILL_SEGMENT`` steps), so
+no lane waits for the longest trajectory of a chunk; ``rollout="chunked"`` (builds before
+session 10) steps chunks of ``num_envs`` consecutive trajectories for the full length.
 
 Layout of ``DIR``::
 
@@ -15,10 +18,12 @@ Layout of ``DIR``::
     trajectories/traj_000000/    data.csv, metadata.json, summary.txt, videos/<camera>.mp4
                                  (and videos/<camera>_diagnostic.mp4: step, grasp, distances drawn)
 
-Trajectory i depends only on ``(config, i)``: its key is ``fold_in(PRNGKey(seed), i)`` and its
-chunk is always ``[i // num_envs * num_envs, ... + num_envs)`` (padded past the end), so a
-rerun rebuilds exactly what is missing, bit for bit. Each trajectory directory is written under
-a temporary name and renamed when complete: a crash loses at most the chunk in flight.
+Trajectory i depends only on ``(config, i)``: its key is ``fold_in(PRNGKey(seed), i)``; a refill
+lane computes it alone whatever the other lanes run (the lanes of one compiled program do not
+mix), and a chunk is always ``[i // num_envs * num_envs, ... + num_envs)`` (padded past the
+end), so a rerun rebuilds exactly what is missing, bit for bit. Each trajectory directory is
+written under a temporary name and renamed when complete: a crash loses at most the
+trajectories in flight.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from mjx_hj.dataset import labels as lab
 from mjx_hj.dataset.reader import DIAGNOSTIC_SUFFIX
 from mjx_hj.dataset.scene import DEFAULT_DISTRACTORS, LAYOUT_FAMILIES, RECEPTACLE, TASK_OBJECT, DatasetScene, DatasetSceneConfig
 from mjx_hj.envs import render
+from mjx_hj.envs.base import where_envs
 from mjx_hj.envs.manipulation import PickPlaceGains, pick_place_action, quat_yaw
 from mjx_hj.envs.objects import BLOCK_HALF
 from mjx_hj.envs.robot import SceneOptions
@@ -57,6 +63,9 @@ INSTRUCTION = "put the red block in the goal region"
 GOAL = "(In red_block goal_region)"
 TRAJ_DIR = "trajectories"
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "grip")
+
+
+ROLLOUTS: tuple[str, ...] = ("refill", "chunked")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +94,10 @@ class DatasetConfig:
     # dynamic obstacle blow up (4 of 40 trajectories, at the very contact a violation label
     # needs; 0 of 40 at 10, for 16% of the build rate): docs/DATASET.md.
     solver_iterations: int = 10
+    # How trajectories share the batch (ROLLOUTS): "refill" gives a lane the next trajectory as
+    # soon as its own is complete; "chunked" (the builds before session 10, the shipped sample)
+    # steps chunks of num_envs consecutive trajectories for settle + max_steps each.
+    rollout: str = "refill"
 
     def __post_init__(self):
         validation.integer("trajectories", self.trajectories, 1)
@@ -93,6 +106,8 @@ class DatasetConfig:
         validation.integer("settle_steps", self.settle_steps, 0)
         validation.integer("num_envs", self.num_envs, 1)
         validation.integer("solver_iterations", self.solver_iterations, 1)
+        if self.rollout not in ROLLOUTS:
+            raise ValueError(f"unknown rollout {self.rollout!r}; accepted rollouts: {list(ROLLOUTS)}")
         validation.integer("size", self.size, 8, 2048)
         validation.in_range("fps", self.fps, 0, low_open=True)
         object.__setattr__(self, "cameras", tuple(self.cameras))
@@ -147,30 +162,44 @@ def _record(env: DatasetScene, state, action: jax.Array, labels: dict[str, jax.A
 
 
 def trajectory_program(config: DatasetConfig) -> Callable[[jax.Array], dict[str, Any]]:
-    """The jitted, vmapped rollout: keys [B] -> per-trajectory records (time axis T+1)."""
+    """The chunked rollout (``rollout="chunked"``), jitted and vmapped: keys [B] ->
+    per-trajectory records (time axis T+1)."""
     return _program(config.scene_config(), config.max_steps, config.settle_steps, config.noise_std,
                     config.hover, config.transport_height, config.speed)
 
 
 @functools.lru_cache(maxsize=4)
-def _program(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed):
+def _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed):
+    """The one definition of a trajectory, for both rollouts: ``start(key) -> (carry, fixed)``
+    and ``body(fixed)``, the scan body ``(carry, (i, noise key)) -> (carry, (record, alive))``
+    of iteration ``i`` (settling, then control)."""
     env = scene_for(scene_config)
     sets = env._sets
     families = env._family_ids
     scale = jnp.asarray(env.control.max_translation)
+    settle = jnp.zeros(7).at[6].set(-1.0)  # no motion, gripper open
+    n = len(env.specs)
+    total = settle_steps + max_steps + 1
 
-    def one(key: jax.Array) -> dict[str, Any]:
+    def start(key: jax.Array) -> tuple[Any, dict[str, Any]]:
         k_code, k_fam, k_scene, k_p, k_noise = jax.random.split(key, 5)
         code = sets[jax.random.randint(k_code, (), 0, sets.shape[0])]
         family = families[jax.random.randint(k_fam, (), 0, families.shape[0])]
         kp = jax.random.split(k_p, 4)
         params = dict(noise_std=_uniform(kp[0], noise_std), hover=_uniform(kp[1], hover),
                       transport_height=_uniform(kp[2], transport_height), speed=_uniform(kp[3], speed))
-        gains = PickPlaceGains(hover=params["hover"], transport_height=params["transport_height"])
         code = env.designate(k_scene, family, code)
         state = env.reset_with_layout(k_scene, code, family)
-        settle = jnp.zeros(7).at[6].set(-1.0)  # no motion, gripper open
-        n = len(env.specs)
+        carry = (state, jnp.zeros(7), jnp.zeros((n, 2)), jnp.zeros(1 + n, bool), jnp.zeros((), bool))
+        d0 = state.data["physics"]
+        fixed = dict(code=code, family=family, params=params, layout_valid=state.data["layout_valid"],
+                     mocap_pos=d0.mocap_pos, mocap_quat=d0.mocap_quat,
+                     step_keys=jax.random.split(k_noise, total))
+        return carry, fixed
+
+    def body(fixed: dict[str, Any]) -> Callable:
+        code, params = fixed["code"], fixed["params"]
+        gains = PickPlaceGains(hover=params["hover"], transport_height=params["transport_height"])
 
         def nominal(s, k):
             d = s.data["physics"]
@@ -182,10 +211,10 @@ def _program(scene_config, max_steps, settle_steps, noise_std, hover, transport_
             noise = params["noise_std"] * jax.random.normal(k, (3,))
             return jnp.clip(a.at[:3].set(a[:3] * params["speed"] + noise), -1.0, 1.0)
 
-        # One scan over settling and control, so the step and the labels are traced (compiled)
-        # once: iteration i records state i (with the action that produced it) and then steps.
-        # Frame 0 is state ``settle_steps``; the episode clock restarts there.
-        def body(carry, xs):
+        # One scan body over settling and control, so the step and the labels are traced
+        # (compiled) once: iteration i records state i (with the action that produced it) and
+        # then steps. Frame 0 is state ``settle_steps``; the episode clock restarts there.
+        def step(carry, xs):
             s, prev_a, ref_xy, moved, ended = carry
             i, k = xs
             first = i == settle_steps
@@ -204,19 +233,70 @@ def _program(scene_config, max_steps, settle_steps, noise_std, hover, transport_
             new = jax.tree_util.tree_map(lambda old, nw: jnp.where(ended, old, nw), s, new)
             return (new, a, ref_xy, moved, ended | ends), (rec, alive)
 
-        total = settle_steps + max_steps + 1
-        carry = (state, jnp.zeros(7), jnp.zeros((n, 2)), jnp.zeros(1 + n, bool), jnp.zeros((), bool))
-        xs = (jnp.arange(total), jax.random.split(k_noise, total))
-        _, (recs, alive) = jax.lax.scan(body, carry, xs)
+        return step
+
+    return start, body
+
+
+def _trajectory_length(alive: jax.Array, settle_steps: int, max_steps: int) -> jax.Array:
+    """Frames of a trajectory from its per-iteration ``alive`` [..., iterations]: frame 0 always
+    exists; frame j > 0 exists if the step that made it (iteration settle_steps + j - 1) ran
+    before the episode ended."""
+    return 1 + alive[..., settle_steps : settle_steps + max_steps].sum(-1)
+
+
+@functools.lru_cache(maxsize=4)
+def _program(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed):
+    start, body = _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed)
+    total = settle_steps + max_steps + 1
+
+    def one(key: jax.Array) -> dict[str, Any]:
+        carry, fixed = start(key)
+        _, (recs, alive) = jax.lax.scan(body(fixed), carry, (jnp.arange(total), fixed.pop("step_keys")))
         recs = jax.tree_util.tree_map(lambda x: x[settle_steps:], recs)
-        # Frame 0 always exists; frame j > 0 exists if the step that made it (iteration
-        # settle_steps + j - 1) ran before the episode ended.
-        length = 1 + jnp.sum(alive[settle_steps : settle_steps + max_steps])
-        d0 = state.data["physics"]
-        return dict(records=recs, length=length, code=code, family=family, params=params,
-                    layout_valid=state.data["layout_valid"], mocap_pos=d0.mocap_pos, mocap_quat=d0.mocap_quat)
+        return dict(records=recs, length=_trajectory_length(alive, settle_steps, max_steps), **fixed)
 
     return jax.jit(jax.vmap(one))
+
+
+# Iterations per call of the refill rollout's compiled segment: a lane whose trajectory ended
+# idles until the segment ends, then takes the next trajectory (about half a segment idle per
+# trajectory, against a chunk's wait for its longest trajectory).
+REFILL_SEGMENT = 16
+
+
+@functools.lru_cache(maxsize=4)
+def _refill_program(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed):
+    """The refill rollout (``rollout="refill"``): B lanes each run one trajectory at a time.
+    ``segment(lanes, keys [B], restart [B], idle [B]) -> (lanes, (records, alive, active))`` first
+    starts ``keys`` in the ``restart`` lanes and idles the ``idle`` ones, then runs
+    ``REFILL_SEGMENT`` iterations of every lane (records ``[iterations, B, ...]``); a lane's
+    ``done`` says its trajectory is complete (its last frame recorded). ``new_lanes(keys)`` (not
+    jitted: for its shapes) is what a restart puts in a lane."""
+    start, body = _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed)
+    total = settle_steps + max_steps + 1
+
+    def new_lane(key: jax.Array) -> dict[str, Any]:
+        carry, fixed = start(key)
+        return dict(carry=carry, fixed=fixed, i=jnp.zeros((), jnp.int32), done=jnp.zeros((), bool))
+
+    def lane_step(lane: dict[str, Any]) -> tuple[dict[str, Any], tuple]:
+        i, done, fixed = lane["i"], lane["done"], lane["fixed"]
+        key = fixed["step_keys"][jnp.minimum(i, total - 1)]
+        carry, (rec, alive) = body(fixed)(lane["carry"], (i, key))
+        # Complete once the frame of its last step is recorded (or the iterations are used up).
+        # A complete lane has ended (the time limit ends an episode at max_steps), so the body
+        # already holds its state: no second select over the state here.
+        complete = ((i >= settle_steps) & ~alive) | (i >= total - 1)
+        lane = dict(carry=carry, fixed=fixed, i=jnp.where(done, i, i + 1), done=done | complete)
+        return lane, (rec, alive, ~done)
+
+    def segment(lanes, keys, restart, idle):
+        lanes = where_envs(restart, jax.vmap(new_lane)(keys), lanes)
+        lanes = dict(lanes, done=lanes["done"] | idle)
+        return jax.lax.scan(lambda ls, _: jax.vmap(lane_step)(ls), lanes, None, length=REFILL_SEGMENT)
+
+    return jax.vmap(new_lane), jax.jit(segment)
 
 
 def trajectory_key(seed: int, index: int) -> jax.Array:
@@ -428,10 +508,17 @@ def read_metadata(path: Path) -> dict[str, Any]:
 class BuildReport:
     built: int
     skipped: int
-    seconds: float  # wall time of the built chunks (compile included)
-    compile_s: float  # the first built chunk's program call: compile plus one chunk of physics
-    steady_built: int = 0  # trajectories of the chunks after the first built one
+    seconds: float  # wall time of the build's program calls and writing (compile included)
+    compile_s: float  # the first program call: compile plus one chunk (or segment) of physics
+    steady_built: int = 0  # trajectories written after the first program call
     steady_s: float = 0.0  # their wall time (physics, rendering, writing; no compile)
+    lane_iterations: int = 0  # scan iterations the batch lanes ran (B per iteration)
+    active_iterations: int = 0  # of them, iterations that recorded a trajectory's state
+
+    @property
+    def lane_use(self) -> float:
+        """Share of the lanes' iterations that went into trajectories (1: no lane waited)."""
+        return self.active_iterations / self.lane_iterations if self.lane_iterations else 0.0
 
     @property
     def steady_rate(self) -> float:
@@ -472,42 +559,121 @@ def build(config: DatasetConfig, out: str | os.PathLike,
 
         # the videos keep the model's anti-aliasing (multisamples None), as render_rollout's do
         views = ViewPool(env.mj_model, config.cameras, config.size, config.size, workers=workers, multisamples=None)
-    program = trajectory_program(config)
-    B = config.num_envs
-    chunks = math.ceil(config.trajectories / B)
-    built = skipped = steady_built = 0
-    busy = compile_s = steady_s = 0.0
+    tally = _Tally(config, progress)
     try:
-        for c in range(chunks):
-            indices = [i for i in range(c * B, (c + 1) * B) if i < config.trajectories]
-            todo = [i for i in indices if not is_finished(out, i)]
-            skipped += len(indices) - len(todo)
-            if not todo:
-                continue
-            start = time.perf_counter()
-            keys = jnp.stack([trajectory_key(config.seed, i) for i in range(c * B, (c + 1) * B)])
-            result = jax.device_get(program(keys))
-            if built == 0:
-                compile_s = time.perf_counter() - start
-            for i in todo:
-                member = jax.tree_util.tree_map(lambda x: x[i - c * B], result)
-                write_trajectory(out, config, env, i, member, views)
-            if built:
-                steady_built += len(todo)
-                steady_s += time.perf_counter() - start
-            built += len(todo)
-            busy += time.perf_counter() - start
-            if progress is not None:
-                done = built + skipped
-                # After the first chunk the rate leaves the compile out (it is paid once).
-                rate = steady_built / steady_s if steady_s else built / busy
-                progress({"done": done, "of": config.trajectories, "built": built, "rate": rate,
-                          "eta_s": (config.trajectories - done) / rate if rate else float("inf")})
+        loop = _build_refill if config.rollout == "refill" else _build_chunked
+        loop(config, out, env, views, tally)
     finally:
         if views is not None:
             views.close()
     metas = [read_metadata(out / TRAJ_DIR / traj_name(i) / "metadata.json") for i in range(config.trajectories)
              if is_finished(out, i)]
     write_index(out, metas)
-    return BuildReport(built=built, skipped=skipped, seconds=busy, compile_s=compile_s,
-                       steady_built=steady_built, steady_s=steady_s)
+    return tally.report()
+
+
+class _Tally:
+    """A build's counts and clocks, and its progress callback, for either rollout."""
+
+    def __init__(self, config: DatasetConfig, progress: Callable[[dict[str, Any]], None] | None):
+        self.config, self.progress = config, progress
+        self.built = self.skipped = self.steady_built = self.lane_iterations = self.active_iterations = 0
+        self.busy = self.compile_s = self.steady_s = 0.0
+
+    def physics(self, started: float, first: bool) -> None:
+        """After the first program call: its wall time is the compile plus one call of physics."""
+        if first:
+            self.compile_s = time.perf_counter() - started
+
+    def finished(self, count: int, started: float, steady: bool) -> None:
+        """``count`` trajectories written since ``started``; ``steady``: none of it was the compile."""
+        elapsed = time.perf_counter() - started
+        if steady:
+            self.steady_built += count
+            self.steady_s += elapsed
+        self.built += count
+        self.busy += elapsed
+        if self.progress is not None:
+            done = self.built + self.skipped
+            # After the first call the rate leaves the compile out (it is paid once).
+            rate = self.steady_built / self.steady_s if self.steady_s else self.built / max(self.busy, 1e-9)
+            self.progress({"done": done, "of": self.config.trajectories, "built": self.built, "rate": rate,
+                           "eta_s": (self.config.trajectories - done) / rate if rate else float("inf")})
+
+    def report(self) -> "BuildReport":
+        return BuildReport(built=self.built, skipped=self.skipped, seconds=self.busy, compile_s=self.compile_s,
+                           steady_built=self.steady_built, steady_s=self.steady_s,
+                           lane_iterations=self.lane_iterations, active_iterations=self.active_iterations)
+
+
+def _build_chunked(config: DatasetConfig, out: Path, env: DatasetScene, views, tally: _Tally) -> None:
+    """Chunks of ``num_envs`` consecutive trajectories, each stepped ``settle + max_steps``."""
+    program = trajectory_program(config)
+    B = config.num_envs
+    for c in range(math.ceil(config.trajectories / B)):
+        indices = [i for i in range(c * B, (c + 1) * B) if i < config.trajectories]
+        todo = [i for i in indices if not is_finished(out, i)]
+        tally.skipped += len(indices) - len(todo)
+        if not todo:
+            continue
+        started = time.perf_counter()
+        keys = jnp.stack([trajectory_key(config.seed, i) for i in range(c * B, (c + 1) * B)])
+        result = jax.device_get(program(keys))
+        first = tally.built == 0
+        tally.physics(started, first)
+        total = config.settle_steps + config.max_steps + 1
+        tally.lane_iterations += B * total
+        tally.active_iterations += int(np.minimum(np.asarray(result["length"]) + config.settle_steps, total).sum())
+        for i in todo:
+            write_trajectory(out, config, env, i, jax.tree_util.tree_map(lambda x: x[i - c * B], result), views)
+        tally.finished(len(todo), started, steady=not first)
+
+
+def _build_refill(config: DatasetConfig, out: Path, env: DatasetScene, views, tally: _Tally) -> None:
+    """``num_envs`` lanes; a lane whose trajectory is complete takes the next missing one."""
+    new_lanes, segment = _refill_program(config.scene_config(), config.max_steps, config.settle_steps,
+                                         config.noise_std, config.hover, config.transport_height, config.speed)
+    B = config.num_envs
+    todo = [i for i in range(config.trajectories) if not is_finished(out, i)]
+    tally.skipped += config.trajectories - len(todo)
+    if not todo:
+        return
+    todo.reverse()  # pop() takes them in index order
+    lane_of: list[int | None] = [None] * B  # the trajectory each lane runs
+    parts: list[list[tuple[dict[str, np.ndarray], np.ndarray]]] = [[] for _ in range(B)]
+    dummy = trajectory_key(config.seed, 0)
+    # Shapes only (no compile of its own): the first call starts every lane (idle ones on a dummy key).
+    lanes = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(new_lanes, jnp.stack([dummy] * B)))
+    calls = 0
+    while todo or any(t is not None for t in lane_of):
+        started = time.perf_counter()
+        restart = np.full(B, calls == 0)
+        keys = [dummy] * B
+        for b in range(B):
+            if lane_of[b] is None and todo:
+                lane_of[b] = todo.pop()
+                keys[b], restart[b] = trajectory_key(config.seed, lane_of[b]), True
+        idle = np.asarray([t is None for t in lane_of])
+        lanes, (rec, alive, active) = segment(lanes, jnp.stack(keys), jnp.asarray(restart), jnp.asarray(idle))
+        rec, alive, active, done, fixed = jax.device_get(
+            (rec, alive, active, lanes["done"], {k: v for k, v in lanes["fixed"].items() if k != "step_keys"}))
+        tally.physics(started, calls == 0)
+        tally.lane_iterations += active.size
+        tally.active_iterations += int(active.sum())
+        written = 0
+        for b in range(B):
+            if lane_of[b] is None:
+                continue
+            rows = active[:, b]
+            parts[b].append(({k: v[rows, b] for k, v in rec.items()}, alive[rows, b]))
+            if done[b]:
+                recs = {k: np.concatenate([p[0][k] for p in parts[b]]) for k in rec}
+                lane_alive = np.concatenate([p[1] for p in parts[b]])
+                member = dict(records={k: v[config.settle_steps :] for k, v in recs.items()},
+                              length=_trajectory_length(lane_alive, config.settle_steps, config.max_steps),
+                              **jax.tree_util.tree_map(lambda x: x[b], fixed))
+                write_trajectory(out, config, env, lane_of[b], member, views)
+                written += 1
+                lane_of[b], parts[b] = None, []
+        tally.finished(written, started, steady=calls > 0)
+        calls += 1

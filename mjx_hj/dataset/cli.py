@@ -19,7 +19,7 @@ from mjx_hj.errors import UserError
 
 def register(commands: Any, bench: Any) -> None:
     """Add ``dataset`` (build, check, card) to the hub's sub-commands (no bench)."""
-    from mjx_hj.dataset.build import DatasetConfig
+    from mjx_hj.dataset.build import ROLLOUTS, DatasetConfig
     from mjx_hj.dataset.scene import DESIGNATIONS, LAYOUT_FAMILIES
 
     d = DatasetConfig()
@@ -32,6 +32,9 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--max-steps", type=int, default=d.max_steps, help="control steps at most per trajectory")
     b.add_argument("--settle-steps", type=int, default=d.settle_steps)
     b.add_argument("--num-envs", type=int, default=d.num_envs, help="trajectories simulated together")
+    b.add_argument("--rollout", default=d.rollout, choices=list(ROLLOUTS),
+                   help="refill: a lane takes the next trajectory once its own is complete; chunked: chunks of "
+                        "--num-envs trajectories stepped for the full length (builds before session 10)")
     b.add_argument("--cameras", nargs="*", default=list(d.cameras), help="cameras to record (none: no videos)")
     b.add_argument("--size", type=int, default=d.size, help="video height and width (pixels)")
     b.add_argument("--fps", type=float, default=d.fps)
@@ -67,7 +70,7 @@ def run_build(args: argparse.Namespace) -> int:
         num_envs=args.num_envs, cameras=tuple(args.cameras), size=args.size, fps=args.fps, diagnostic=args.diagnostic,
         dynamic_obstacles=not args.kinematic_obstacles, families=tuple(args.families),
         distractors=tuple(args.distractors), designation=args.designation,
-        solver_iterations=args.solver_iterations)
+        solver_iterations=args.solver_iterations, rollout=args.rollout)
 
     def progress(info: dict[str, Any]) -> None:
         if not args.quiet:
@@ -77,8 +80,9 @@ def run_build(args: argparse.Namespace) -> int:
     report = build(config, out, progress=progress, workers=args.workers)
     rate = f"{report.built / report.seconds:.2f} trajectories/s" if report.seconds else "nothing new"
     steady = f", {report.steady_rate:.2f} trajectories/s after it" if report.steady_s else ""
+    use = f"; lanes used {report.lane_use:.0%} of their steps" if report.lane_iterations else ""
     print(f"dataset {out}: built {report.built}, kept {report.skipped} from before; {rate} in all "
-          f"(first chunk with compile {report.compile_s:.1f} s{steady})", file=sys.stdout, flush=True)
+          f"(first program call with compile {report.compile_s:.1f} s{steady}){use}", file=sys.stdout, flush=True)
     return 0
 
 
