@@ -51,9 +51,9 @@ LAYOUT_FAMILIES: tuple[str, ...] = ("transport path", "around source", "around g
 # carried block's and the hand's path and topples, so it is hit from further off the segment);
 # "random" the drawn set.
 DESIGNATIONS: tuple[str, ...] = ("in the way", "tall in the way", "random")
-# m of path gap per m of height: fitted on seed 0's 50 rollouts, checked on held-out seeds
+# m of path gap per m of height: the best of 0-0.5 on seeds 0-3 (50 rollouts each), checked on seed 4
 # (docs/DATASET.md, "Designation").
-HEIGHT_WEIGHT = 0.2
+HEIGHT_WEIGHT = 0.5
 # Distractors: catalogue objects the filters never trained on (non-sphere types: footprints are
 # rectangles or discs).
 DEFAULT_DISTRACTORS: tuple[str, ...] = ("moka pot", "blue mug")
