@@ -147,7 +147,6 @@ def test_constraint_names_the_obstacles_in_the_way():
     heights = np.asarray([s.height for s in tall.specs])
     names = [s.name for s in tall.specs]
     assert heights[names.index("wine bottle")] > heights[names.index("milk box")] > heights[names.index("black book")]
-    differ = 0
     for seed, family, drawn in ((0, 0, (0, 1, 0)), (1, 1, (1, 0, 1)), (2, 2, (0, 0, 1)), (3, 3, (1, 1, 0))):
         key, fam, drawn = jax.random.PRNGKey(seed), jnp.asarray(family), jnp.asarray(drawn, jnp.float32)
         gaps = np.asarray(env.path_gaps(key, fam))
@@ -159,6 +158,7 @@ def test_constraint_names_the_obstacles_in_the_way():
         tall_code = np.asarray(tall.designate(key, fam, drawn))
         assert set(np.nonzero(tall_code)[0]) == set(np.argsort(gaps - HEIGHT_WEIGHT * heights)[:k])
     # the two rules disagree somewhere among a few scenes (else the new rule would be a no-op)
+    differ = 0
     for seed in range(40):
         key, fam, one = jax.random.PRNGKey(100 + seed), jnp.asarray(seed % 4), jnp.asarray((1.0, 0.0, 0.0))
         differ += int(np.any(np.asarray(env.designate(key, fam, one)) != np.asarray(tall.designate(key, fam, one))))

@@ -161,11 +161,16 @@ def _record(env: DatasetScene, state, action: jax.Array, labels: dict[str, jax.A
                 qpos=d.qpos, qvel=d.qvel, **labels)
 
 
+def _program_args(config: DatasetConfig) -> tuple:
+    """What the compiled rollouts depend on (their cache key): not the trajectory count."""
+    return (config.scene_config(), config.max_steps, config.settle_steps, config.noise_std,
+            config.hover, config.transport_height, config.speed)
+
+
 def trajectory_program(config: DatasetConfig) -> Callable[[jax.Array], dict[str, Any]]:
     """The chunked rollout (``rollout="chunked"``), jitted and vmapped: keys [B] ->
     per-trajectory records (time axis T+1)."""
-    return _program(config.scene_config(), config.max_steps, config.settle_steps, config.noise_std,
-                    config.hover, config.transport_height, config.speed)
+    return _program(*_program_args(config))
 
 
 @functools.lru_cache(maxsize=4)
@@ -631,8 +636,7 @@ def _build_chunked(config: DatasetConfig, out: Path, env: DatasetScene, views, t
 
 def _build_refill(config: DatasetConfig, out: Path, env: DatasetScene, views, tally: _Tally) -> None:
     """``num_envs`` lanes; a lane whose trajectory is complete takes the next missing one."""
-    new_lanes, segment = _refill_program(config.scene_config(), config.max_steps, config.settle_steps,
-                                         config.noise_std, config.hover, config.transport_height, config.speed)
+    new_lanes, segment = _refill_program(*_program_args(config))
     B = config.num_envs
     todo = [i for i in range(config.trajectories) if not is_finished(out, i)]
     tally.skipped += config.trajectories - len(todo)
