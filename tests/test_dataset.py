@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -218,3 +219,30 @@ def test_killed_build_resumes_to_the_same_dataset(built, tmp_path):
         for name in ("data.csv", "metadata.json", "summary.txt"):
             assert (traj / b.traj_name(i) / name).read_bytes() == (out / "trajectories" / b.traj_name(i) / name).read_bytes()
     assert chk.check(killed).ok
+
+
+def test_a_trained_policy_drives_the_rollout(tmp_path):
+    """With ``--policy`` the nominal is the policy: with no noise and full speed every recorded
+    action is the policy's action on the features of the frame before it (read back from the CSV)."""
+    from mjx_hj.dataset import policy as pol
+
+    sample = Path(__file__).resolve().parents[1] / "docs" / "dataset_sample"
+    policy, _ = pol.train([sample], pol.PolicyConfig(hidden_size=32, depth=1, steps=100, validation_share=0.0))
+    pol.save(policy, tmp_path / "policy")
+    config = b.DatasetConfig(trajectories=2, num_envs=2, max_steps=6, settle_steps=2, noise_std=(0.0, 0.0),
+                             speed=(1.0, 1.0), policy=str(tmp_path / "policy"))
+    b.build(config, tmp_path / "data")
+    ds = dataset.open(tmp_path / "data")
+    for i in range(2):
+        traj = ds[i]
+        assert traj.metadata["nominal"] == {"policy": config.policy, "policy_sha256": policy.sha256}
+        assert "hover" not in traj.metadata["perturbation"] and "noise_std" in traj.metadata["perturbation"]
+        robot, poses, held = pol.records_from_columns(traj.columns)
+        expected = np.asarray(policy.act(pol.features(jnp.asarray(robot), jnp.asarray(poses), jnp.asarray(held))))
+        actions = np.stack([traj.columns[f"action_{a}"] for a in b.ACTION_NAMES], -1)
+        np.testing.assert_allclose(actions[1:], expected[:-1], atol=2e-3)  # CSV: 6 significant digits
+    # Resuming with another policy in the same --out is refused.
+    other, _ = pol.train([sample], pol.PolicyConfig(hidden_size=32, depth=1, steps=100, validation_share=0.0, seed=1))
+    pol.save(other, tmp_path / "other")
+    with pytest.raises(ValueError, match="other settings"):
+        b.build(dataclasses.replace(config, policy=str(tmp_path / "other"), policy_sha256=""), tmp_path / "data")

@@ -47,6 +47,7 @@ import numpy as np
 
 from mjx_hj import outputs, validation
 from mjx_hj.dataset import labels as lab
+from mjx_hj.dataset.policy import features as pol_features
 from mjx_hj.dataset.reader import DIAGNOSTIC_SUFFIX
 from mjx_hj.dataset.scene import DEFAULT_DISTRACTORS, LAYOUT_FAMILIES, RECEPTACLE, TASK_OBJECT, DatasetScene, DatasetSceneConfig
 from mjx_hj.envs import render
@@ -66,6 +67,7 @@ ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "grip")
 
 
 ROLLOUTS: tuple[str, ...] = ("refill", "chunked")
+SCRIPT_PERTURBATIONS = ("hover", "transport_height")  # act inside the scripted nominal only
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +100,10 @@ class DatasetConfig:
     # soon as its own is complete; "chunked" (the builds before session 10, the shipped sample)
     # steps chunks of num_envs consecutive trajectories for settle + max_steps each.
     rollout: str = "refill"
+    # A trained nominal (``mjx_hj.dataset.policy``: a directory, "" for the scripted one) and its
+    # params' sha256 (filled in from the policy when empty; a resumed build refuses another).
+    policy: str = ""
+    policy_sha256: str = ""
 
     def __post_init__(self):
         validation.integer("trajectories", self.trajectories, 1)
@@ -122,6 +128,20 @@ class DatasetConfig:
             lo, hi = getattr(self, name)
             validation.in_range(f"{name}[0]", lo, 0)
             validation.in_range(f"{name}[1]", hi, lo)
+        if self.policy and not self.policy_sha256:
+            from mjx_hj.dataset import policy as pol
+
+            path = str(Path(self.policy).resolve())
+            object.__setattr__(self, "policy", path)
+            object.__setattr__(self, "policy_sha256", pol.load(path).sha256)
+        elif self.policy_sha256 and not self.policy:
+            raise ValueError(f"policy_sha256={self.policy_sha256!r} is given without a policy directory")
+
+    def policy_ref(self):
+        """The trained nominal as the compiled rollout takes it (None: the scripted nominal)."""
+        from mjx_hj.dataset.policy import PolicyRef
+
+        return PolicyRef(self.policy, self.policy_sha256) if self.policy else None
 
     def scene_config(self) -> DatasetSceneConfig:
         return DatasetSceneConfig(episode_length=self.max_steps, dynamic_obstacles=self.dynamic_obstacles,
@@ -138,6 +158,8 @@ class DatasetConfig:
         unknown = sorted(set(data) - fields)
         if unknown:
             raise ValueError(f"dataset.json has unknown fields {unknown}; accepted: {sorted(fields)}")
+        # Builds before the trained nominal existed ran the scripted one: their absent fields mean that.
+        data = {**{k: "" for k in ("policy", "policy_sha256")}, **data}
         missing = sorted(fields - set(data))
         if missing:  # an older build: its defaults for these may differ from today's
             raise ValueError(f"dataset.json lacks fields {missing} (built by an older mjx-hj); "
@@ -164,7 +186,7 @@ def _record(env: DatasetScene, state, action: jax.Array, labels: dict[str, jax.A
 def _program_args(config: DatasetConfig) -> tuple:
     """What the compiled rollouts depend on (their cache key): not the trajectory count."""
     return (config.scene_config(), config.max_steps, config.settle_steps, config.noise_std,
-            config.hover, config.transport_height, config.speed)
+            config.hover, config.transport_height, config.speed, config.policy_ref())
 
 
 def trajectory_program(config: DatasetConfig) -> Callable[[jax.Array], dict[str, Any]]:
@@ -174,11 +196,13 @@ def trajectory_program(config: DatasetConfig) -> Callable[[jax.Array], dict[str,
 
 
 @functools.lru_cache(maxsize=4)
-def _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed):
+def _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed, policy_ref=None):
     """The one definition of a trajectory, for both rollouts: ``start(key) -> (carry, fixed)``
     and ``body(fixed)``, the scan body ``(carry, (i, noise key)) -> (carry, (record, alive))``
-    of iteration ``i`` (settling, then control)."""
+    of iteration ``i`` (settling, then control). ``policy_ref`` (a ``PolicyRef``) replaces the
+    scripted nominal by a trained policy; the noise and speed perturbations act on either."""
     env = scene_for(scene_config)
+    policy = policy_ref.policy() if policy_ref is not None else None
     sets = env._sets
     families = env._family_ids
     scale = jnp.asarray(env.control.max_translation)
@@ -208,11 +232,15 @@ def _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_
 
         def nominal(s, k):
             d = s.data["physics"]
-            sc = env.scene
-            block = env.block_pose(d)
-            place = jnp.append(env.goal_pos(d)[:2], BLOCK_HALF)
-            a = pick_place_action(sc.tcp_pos(d), sc.tcp_rot(d), s.data["latched"] >= 0, block[:3],
-                                  quat_yaw(block[3:]), place, BLOCK_HALF, scale, gains)
+            held = s.data["latched"] >= 0
+            if policy is not None:
+                a = policy.act(pol_features(env.robot_state(d), env.scene_poses(d), held))
+            else:
+                sc = env.scene
+                block = env.block_pose(d)
+                place = jnp.append(env.goal_pos(d)[:2], BLOCK_HALF)
+                a = pick_place_action(sc.tcp_pos(d), sc.tcp_rot(d), held, block[:3],
+                                      quat_yaw(block[3:]), place, BLOCK_HALF, scale, gains)
             noise = params["noise_std"] * jax.random.normal(k, (3,))
             return jnp.clip(a.at[:3].set(a[:3] * params["speed"] + noise), -1.0, 1.0)
 
@@ -251,8 +279,8 @@ def _trajectory_length(alive: jax.Array, settle_steps: int, max_steps: int) -> j
 
 
 @functools.lru_cache(maxsize=4)
-def _program(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed):
-    start, body = _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed)
+def _program(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed, policy_ref=None):
+    start, body = _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed, policy_ref)
     total = settle_steps + max_steps + 1
 
     def one(key: jax.Array) -> dict[str, Any]:
@@ -271,14 +299,14 @@ REFILL_SEGMENT = 16
 
 
 @functools.lru_cache(maxsize=4)
-def _refill_program(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed):
+def _refill_program(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed, policy_ref=None):
     """The refill rollout (``rollout="refill"``): B lanes each run one trajectory at a time.
     ``segment(lanes, keys [B], restart [B], idle [B]) -> (lanes, (records, alive, active))`` first
     starts ``keys`` in the ``restart`` lanes and idles the ``idle`` ones, then runs
     ``REFILL_SEGMENT`` iterations of every lane (records ``[iterations, B, ...]``); a lane's
     ``done`` says its trajectory is complete (its last frame recorded). ``new_lanes(keys)`` (not
     jitted: for its shapes) is what a restart puts in a lane."""
-    start, body = _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed)
+    start, body = _rollout(scene_config, max_steps, settle_steps, noise_std, hover, transport_height, speed, policy_ref)
     total = settle_steps + max_steps + 1
 
     def new_lane(key: jax.Array) -> dict[str, Any]:
@@ -382,6 +410,7 @@ def _summary(meta: dict[str, Any]) -> str:
         *[f"  {n}: {v:.3f}" for n, v in meta["initial_distances"].items()],
         f"length: {meta['length']} frames ({meta['steps']} actions); success: {meta['success']}; "
         f"violation: {meta['violation']} ({meta['failure_frames']} failure frames, first at {meta['first_failure_frame']})",
+        f"nominal: {meta['nominal'] if meta['nominal'] == 'scripted' else 'policy ' + meta['nominal']['policy']}",
         f"nominal perturbation: " + ", ".join(f"{k}={v:.3f}" for k, v in meta["perturbation"].items()),
         f"cameras: {', '.join(meta['cameras']) or 'none'}; videos: {', '.join(meta['videos']) or 'none'}",
     ]
@@ -449,7 +478,10 @@ def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
         "failure_frames": int(failure.sum()),
         "first_failure_frame": int(np.argmax(failure)) if failure.any() else None,
         "blown_up": bool(np.any(rec["blown_up"][:length] > 0.5)),
-        "perturbation": {k: float(v) for k, v in result["params"].items()},
+        "nominal": {"policy": config.policy, "policy_sha256": config.policy_sha256} if config.policy else "scripted",
+        # A trained nominal takes the action perturbations (noise, speed), not the script's own.
+        "perturbation": {k: float(v) for k, v in result["params"].items()
+                         if not (config.policy and k in SCRIPT_PERTURBATIONS)},
         "cameras": list(config.cameras), "size": config.size, "fps": config.fps,
         "videos": video_names(config.cameras, config.diagnostic),
         "dynamic_obstacles": config.dynamic_obstacles,

@@ -3,6 +3,8 @@
     mjx-hj dataset build --trajectories 50 --out DIR [--cameras agentview wristview] [--size 256]
     mjx-hj dataset check DIR
     mjx-hj dataset card DIR
+    mjx-hj dataset policy --data DIR [DIR ...] --out POLICY    # behaviour cloning: a trained nominal
+    mjx-hj dataset build ... --policy POLICY                   # drive the scenes with it
 
 Rerunning ``build`` on the same ``--out`` with the same settings finishes an interrupted build
 (finished trajectories are kept); a larger ``--trajectories`` extends it.
@@ -18,12 +20,13 @@ from mjx_hj.errors import UserError
 
 
 def register(commands: Any, bench: Any) -> None:
-    """Add ``dataset`` (build, check, card) to the hub's sub-commands (no bench)."""
+    """Add ``dataset`` (build, check, card, policy) to the hub's sub-commands (no bench)."""
     from mjx_hj.dataset.build import ROLLOUTS, DatasetConfig
+    from mjx_hj.dataset.policy import PolicyConfig
     from mjx_hj.dataset.scene import DESIGNATIONS, LAYOUT_FAMILIES
 
     d = DatasetConfig()
-    p = commands.add_parser("dataset", help="the safety-critical trajectory dataset: build, check, card")
+    p = commands.add_parser("dataset", help="the safety-critical trajectory dataset: build, check, card, policy")
     sub = p.add_subparsers(dest="dataset_command", required=True)
     b = sub.add_parser("build", help="roll out the perturbed nominal and write trajectories (resumable)")
     b.add_argument("--trajectories", type=int, default=d.trajectories)
@@ -48,6 +51,8 @@ def register(commands: Any, bench: Any) -> None:
                         "ones counted nearer (HEIGHT_WEIGHT), or a random set")
     b.add_argument("--solver-iterations", type=int, default=d.solver_iterations,
                    help="constraint-solver iterations per physics step (dynamic obstacles need more than Safe Grab's 4)")
+    b.add_argument("--policy", default=d.policy,
+                   help="a trained nominal (`mjx-hj dataset policy`) instead of the scripted one")
     b.add_argument("--workers", type=int, default=0,
                    help="render processes for the videos (0: draw in this process); the same bytes for any count")
     b.add_argument("--quiet", action="store_true")
@@ -58,6 +63,19 @@ def register(commands: Any, bench: Any) -> None:
     k = sub.add_parser("card", help="the statistics table")
     k.add_argument("dir")
     k.set_defaults(func=run_card)
+    pc = PolicyConfig()
+    q = sub.add_parser("policy", help="behaviour-clone a pick-and-place nominal from built datasets")
+    q.add_argument("--data", nargs="+", required=True, help="built dataset directories")
+    q.add_argument("--out", required=True, help="new directory for the policy")
+    q.add_argument("--steps", type=int, default=pc.steps)
+    q.add_argument("--batch-size", type=int, default=pc.batch_size)
+    q.add_argument("--hidden-size", type=int, default=pc.hidden_size)
+    q.add_argument("--depth", type=int, default=pc.depth)
+    q.add_argument("--learning-rate", type=float, default=pc.learning_rate)
+    q.add_argument("--validation-share", type=float, default=pc.validation_share,
+                   help="share of the trajectories held out for the validation error")
+    q.add_argument("--seed", type=int, default=pc.seed)
+    q.set_defaults(func=run_policy)
 
 
 def run_build(args: argparse.Namespace) -> int:
@@ -70,7 +88,7 @@ def run_build(args: argparse.Namespace) -> int:
         num_envs=args.num_envs, cameras=tuple(args.cameras), size=args.size, fps=args.fps, diagnostic=args.diagnostic,
         dynamic_obstacles=not args.kinematic_obstacles, families=tuple(args.families),
         distractors=tuple(args.distractors), designation=args.designation,
-        solver_iterations=args.solver_iterations, rollout=args.rollout)
+        solver_iterations=args.solver_iterations, rollout=args.rollout, policy=args.policy)
 
     def progress(info: dict[str, Any]) -> None:
         if not args.quiet:
@@ -102,4 +120,21 @@ def run_card(args: argparse.Namespace) -> int:
     from mjx_hj.dataset.check import card
 
     print(card(args.dir))
+    return 0
+
+
+def run_policy(args: argparse.Namespace) -> int:
+    from mjx_hj.dataset import policy as pol
+    from mjx_hj.outputs import check_output_dir
+
+    out = check_output_dir(args.out)
+    config = pol.PolicyConfig(hidden_size=args.hidden_size, depth=args.depth, steps=args.steps,
+                              batch_size=args.batch_size, learning_rate=args.learning_rate,
+                              validation_share=args.validation_share, seed=args.seed)
+    policy, report = pol.train(args.data, config)
+    pol.save(policy, out)
+    val = (f"; validation {report['validation_mse']:.4f} (mean action: {report['validation_mse_mean_action']:.4f}) "
+           f"on {report['validation_trajectories']} held-out trajectories" if "validation_mse" in report else "")
+    print(f"policy {out}: {report['pairs']} pairs from {report['train_trajectories']} trajectories; "
+          f"action MSE train {report['train_mse']:.4f} (mean action: {report['train_mse_mean_action']:.4f}){val}")
     return 0
