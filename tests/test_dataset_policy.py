@@ -163,3 +163,15 @@ def test_policy_cli_trains_and_reports(tmp_path, capsys):
     assert pol.load(out).spec["hidden_size"] == 32
     assert main(["dataset", "policy", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "q")]) == 2
     assert "dataset.json is missing" in capsys.readouterr().err
+
+
+def test_shipped_policy_loads_and_reproduces_the_sample():
+    """checkpoints/dataset_policy (docs/DATASET.md: cloned from the 200 trajectories of seeds 0-3)."""
+    shipped = pol.load(Path(__file__).resolve().parents[1] / "checkpoints" / "dataset_policy")
+    assert shipped.spec["training"]["validation_mse"] < 0.1 * shipped.spec["training"]["validation_mse_mean_action"]
+    from mjx_hj import dataset
+
+    ds = dataset.open(SAMPLE)
+    x, y = pol.behaviour_pairs([ds[i].columns for i in range(len(ds))])
+    error = float(np.mean((np.asarray(shipped.act(jnp.asarray(x))) - y) ** 2))
+    assert error < 0.15 * float(np.mean((y - y.mean(0)) ** 2))
