@@ -691,8 +691,10 @@ def _build_refill(config: DatasetConfig, out: Path, env: DatasetScene, views, ta
                 keys[b], restart[b] = trajectory_key(config.seed, lane_of[b]), True
         idle = np.asarray([t is None for t in lane_of])
         lanes, (rec, alive, active) = segment(lanes, jnp.stack(keys), jnp.asarray(restart), jnp.asarray(idle))
-        rec, alive, active, done, fixed = jax.device_get(
-            (rec, alive, active, lanes["done"], {k: v for k, v in lanes["fixed"].items() if k != "step_keys"}))
+        rec, alive, active, done = jax.device_get((rec, alive, active, lanes["done"]))
+        finishing = any(done[b] and lane_of[b] is not None for b in range(B))
+        # A lane's fixed part (scene code, perturbation, mocap poses) is only written with its trajectory.
+        fixed = jax.device_get({k: v for k, v in lanes["fixed"].items() if k != "step_keys"}) if finishing else None
         tally.physics(started, calls == 0)
         tally.lane_iterations += active.size
         tally.active_iterations += int(active.sum())
