@@ -81,6 +81,7 @@ def register(commands: Any, bench: Any) -> None:
 def run_build(args: argparse.Namespace) -> int:
     from mjx_hj.dataset.build import DatasetConfig, build
     from mjx_hj.outputs import check_output_dir
+    from mjx_hj.progress import ProgressBar
 
     out = check_output_dir(args.out)
     config = DatasetConfig(
@@ -90,12 +91,16 @@ def run_build(args: argparse.Namespace) -> int:
         distractors=tuple(args.distractors), designation=args.designation,
         solver_iterations=args.solver_iterations, rollout=args.rollout, policy=args.policy)
 
+    bar = ProgressBar("dataset build", config.trajectories, "trajectories")
+
     def progress(info: dict[str, Any]) -> None:
         if not args.quiet:
-            print(f"dataset build: {info['done']}/{info['of']} trajectories, {info['rate']:.2f} trajectories/s, "
-                  f"ETA {info['eta_s']:.0f} s", file=sys.stderr, flush=True)
+            bar.update(info["done"], info["rate"], info["eta_s"])
 
-    report = build(config, out, progress=progress, workers=args.workers)
+    try:
+        report = build(config, out, progress=progress, workers=args.workers)
+    finally:
+        bar.close()
     rate = f"{report.built / report.seconds:.2f} trajectories/s" if report.seconds else "nothing new"
     steady = f", {report.steady_rate:.2f} trajectories/s after it" if report.steady_s else ""
     use = f"; lanes used {report.lane_use:.0%} of their steps" if report.lane_iterations else ""
