@@ -49,6 +49,7 @@ def test_sample_opens_checks_and_mixes_outcomes():
     bottom_right = np.abs(raw[:, -20:, -20:].astype(int) - diag[:, -20:, -20:]).mean()
     assert top_left > 10 * max(bottom_right, 0.5)
     assert "| with a violation |" in chk.card(SAMPLE)
+    assert "nominal: scripted)" in chk.card(SAMPLE).splitlines()[0]  # built before the trained nominal
 
 
 def test_sample_labels_agree_with_distances_and_index():

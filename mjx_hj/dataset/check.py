@@ -139,7 +139,8 @@ def card(out: str | Path) -> str:
     pct = lambda k: f"{k} ({100 * k / n:.1f}%)"
     lines = [
         f"dataset {out} ({n} of {config['trajectories']} trajectories; seed {config['seed']}, "
-        f"max {config['max_steps']} steps, dynamic obstacles: {config['dynamic_obstacles']})",
+        f"max {config['max_steps']} steps, dynamic obstacles: {config['dynamic_obstacles']}, "
+        f"nominal: {'policy ' + config['policy'] if config.get('policy') else 'scripted'})",
         "",
         "| quantity | value |", "|---|---|",
         f"| trajectories | {n} |",
