@@ -133,7 +133,8 @@ class DatasetConfig:
 
             path = str(Path(self.policy).resolve())
             object.__setattr__(self, "policy", path)
-            object.__setattr__(self, "policy_sha256", pol.load(path).sha256)
+            # Loaded once here; the rollout's PolicyRef then finds it in the same cache.
+            object.__setattr__(self, "policy_sha256", pol.load_once(path).sha256)
         elif self.policy_sha256 and not self.policy:
             raise ValueError(f"policy_sha256={self.policy_sha256!r} is given without a policy directory")
 

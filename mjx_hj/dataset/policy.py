@@ -32,6 +32,8 @@ import optax
 import orbax.checkpoint as ocp
 
 from mjx_hj import outputs, validation
+from mjx_hj.envs.manipulation import quat_yaw
+from mjx_hj.envs.objects import BLOCK_HALF
 from mjx_hj.errors import drop_failed_reads, one_line, storage_error
 from mjx_hj.networks import MLP
 from mjx_hj.trained import nonfinite_leaves, params_sha256
@@ -62,9 +64,6 @@ def features(robot: jax.Array, poses: jax.Array, held: jax.Array) -> jax.Array:
 
     TCP position (3), TCP orientation (6), fingers (2), held (1), block position (3), block
     minus TCP (3), block yaw as cos and sin (2), place point minus TCP (3), minus block (3)."""
-    from mjx_hj.envs.manipulation import quat_yaw
-    from mjx_hj.envs.objects import BLOCK_HALF
-
     tcp, tcp_quat, fingers = robot[..., 14:17], robot[..., 17:21], robot[..., 21:23]
     block = poses[..., BLOCK_ROW, :3]
     yaw = jnp.vectorize(quat_yaw, signature="(4)->()")(poses[..., BLOCK_ROW, 3:7])
@@ -286,17 +285,20 @@ class PolicyRef:
     sha256: str
 
     def policy(self) -> Policy:
-        return _load_cached(self.path, self.sha256)
+        return load_once(self.path, self.sha256)
 
 
-_CACHE: dict[tuple[str, str], Policy] = {}
+_CACHE: dict[tuple[str, str], Policy] = {}  # (directory, params sha256) -> the policy loaded from it
 
 
-def _load_cached(path: str, sha256: str) -> Policy:
-    if (path, sha256) not in _CACHE:
-        policy = load(path)
-        if policy.sha256 != sha256:
-            raise ValueError(f"policy at {path} changed since the build recorded it (params sha256 "
-                             f"{policy.sha256[:12]}, recorded {sha256[:12]}); use the same policy or another --out")
-        _CACHE[(path, sha256)] = policy
-    return _CACHE[(path, sha256)]
+def load_once(path: str, sha256: str = "") -> Policy:
+    """:func:`load` of ``path``, restored and verified once per process for each hash it had;
+    with ``sha256`` (the hash a build recorded), a policy whose weights differ is refused."""
+    if sha256 and (path, sha256) in _CACHE:
+        return _CACHE[(path, sha256)]
+    policy = load(path)
+    if sha256 and policy.sha256 != sha256:
+        raise ValueError(f"policy at {path} changed since the build recorded it (params sha256 "
+                         f"{policy.sha256[:12]}, recorded {sha256[:12]}); use the same policy or another --out")
+    _CACHE[(path, policy.sha256)] = policy
+    return policy
