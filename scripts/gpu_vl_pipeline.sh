@@ -2,14 +2,15 @@
 # One GPU call for a VL filter of TASK: latents (default encoder, 64 px: its input size),
 # SAC-HJ training on them, then the main, constraint and OOD evaluations on 50 fixed scenes.
 # Usage (on the device machine, after `source scripts/gpu_env.sh`):
-#   [TRAIN_EXTRA="--twin-min-weight 0.5 ..."] bash scripts/gpu_vl_pipeline.sh TASK TRANSITIONS EPOCHS OUTDIR [SUITE]
+#   [LATENTS_EXTRA="--exploration-noise-spread 1 ..."] [TRAIN_EXTRA="--twin-min-weight 0.5 ..."] \
+#     bash scripts/gpu_vl_pipeline.sh TASK TRANSITIONS EPOCHS OUTDIR [SUITE]
 set -uo pipefail
 task=$1; transitions=$2; epochs=$3; out=$4; suite=${5:-}
 mjxhj() { python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys.argv[1:]))" "$@"; }
 mkdir -p "$out"
 t0=$(date +%s)
 mjxhj latents --task "$task" --encoder default --pooling mean --transitions "$transitions" --num-envs 512 \
-  --steps 64 --shard-size 32768 --size 64 --workers 16 --out "/tmp/lat_$task" 2>&1 | tail -4 | tee "$out/latents.log"
+  --steps 64 --shard-size 32768 --size 64 --workers 16 ${LATENTS_EXTRA:-} --out "/tmp/lat_$task" 2>&1 | tail -4 | tee "$out/latents.log"
 t1=$(date +%s)
 mjxhj train --task "$task" --obs vl --latents "/tmp/lat_$task" --filter general --out "$out/train" \
   --epochs "$epochs" --grad-steps 1000 --batch-size 1024 --hidden-size 256 --depth 3 --storage-dtype float16 ${TRAIN_EXTRA:-} --quiet 2>&1 | tail -8 | tee "$out/train.log"

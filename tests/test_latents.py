@@ -149,6 +149,22 @@ def test_config_mismatch_and_corrupt_shard_are_clear_errors(built, tmp_path):
         build_latents(LatentBuildConfig(**SMALL), copy, workers=0)
 
 
+def test_a_build_from_before_the_newer_fields_resumes_and_they_are_checked(built, tmp_path):
+    whole, _ = built
+    copy = tmp_path / "old"
+    shutil.copytree(whole, copy)
+    meta = json.loads((copy / METADATA).read_text())
+    for name in ("behaviour_filter", "exploration_noise_spread"):  # what older builds recorded
+        del meta["identity"][name]
+    (copy / METADATA).write_text(json.dumps(meta))
+    report = build_latents(LatentBuildConfig(**SMALL), copy, workers=0)  # made with their defaults
+    assert all(s.skipped for s in report.shards)
+    with pytest.raises(ValueError, match="exploration_noise_spread: existing 0.0, asked 1.0"):
+        build_latents(LatentBuildConfig(**{**SMALL, "exploration_noise_spread": 1.0}), copy, workers=0)
+    with pytest.raises(ValueError, match="exploration_noise_spread"):
+        LatentBuildConfig(**{**SMALL, "exploration_noise_spread": 1.5})
+
+
 def test_hf_tokens_and_pooled(built, tmp_path):
     pytest.importorskip("torch")
     pytest.importorskip("transformers")

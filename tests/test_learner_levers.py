@@ -166,3 +166,48 @@ def test_restart_fraction_one_restarts_every_ended_episode_from_the_pool():
     assert not TrainConfig().keeps_restart_pool  # the default run keeps no pool
     with pytest.raises(ValueError, match="restart_fraction=0.5 needs the pool"):
         TrainConfig(restart_fraction=0.5, restart_pool=False)
+
+
+@pytest.mark.parametrize("spread", [0.0, 0.5, 1.0])
+def test_noise_spread_runs_the_envs_from_full_noise_down_to_a_nearly_clean_nominal(spread):
+    n, draws = 8, 20_000
+    hyper = TrainConfig(exploration_noise=0.2, exploration_noise_spread=spread).hyper(2)
+    expected = 0.2 * (1.0 - spread * (np.arange(n) + 0.5) / n)
+    np.testing.assert_allclose(np.asarray(loop.noise_scales(n, hyper)), expected, rtol=1e-6)
+    # what the behaviour adds to a nominal inside the action box: each env at its own level
+    keys = jax.random.split(jax.random.PRNGKey(0), draws)
+    noisy = jax.vmap(lambda k: loop.noisy_nominal(jnp.zeros((n, 2)), hyper, k))(keys)
+    np.testing.assert_allclose(np.asarray(noisy).std(axis=(0, 2)), expected, rtol=0.03)
+    with pytest.raises(ValueError, match="exploration_noise_spread"):
+        TrainConfig(exploration_noise_spread=1.5)
+
+
+@pytest.mark.slow
+def test_at_the_default_noise_the_safe_grab_nominal_never_grasps_and_spread_envs_do():
+    """The measurement behind the lever (train/config.py): white noise of std 0.3 on the 7-D
+    action keeps the nominal from ever grasping; with a spread of 1, the quiet envs finish."""
+    from mjx_hj import envs
+
+    env = envs.make("safe_grab")
+    n = 8
+
+    @jax.jit
+    def held_and_done(hyper):
+        state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), n))
+
+        def step(state, key):
+            action = loop.noisy_nominal(jax.vmap(env.nominal_action)(state), hyper, key)
+            nxt = jax.vmap(env.step)(state, action)
+            success = (nxt.done > 0.5) & (nxt.info["truncated"] < 0.5)
+            return nxt, (state.data["latched"] >= 0, success)
+
+        _, (held, success) = jax.lax.scan(step, state, jax.random.split(jax.random.PRNGKey(4), 110))
+        return held.any(0), success.any(0)
+
+    def run(spread):
+        return map(np.asarray, held_and_done(TrainConfig(exploration_noise_spread=spread).hyper(env.action_size)))
+
+    held, success = run(0.0)
+    assert not held.any() and not success.any()
+    held, success = run(1.0)
+    assert success[-2:].all() and not held[:2].any()  # the quietest envs finish, the loudest never grasp

@@ -240,3 +240,31 @@ def test_summary_shown_by_default_and_hidden_when_quiet(tmp_path, capsys):
     assert "trained" not in out and "filter saved to" in out
     assert main([*base, "--out", str(tmp_path / "d"), "--time-limit", "600"]) == 0
     assert "trained 2/2 epochs" in capsys.readouterr().out
+
+
+def test_a_state_with_an_empty_env_leaf_sharded_over_envs_resumes(tmp_path):
+    """An MJX env state holds zero-size leaves (``mjx.Data.act`` of a model without activations)
+    sharded over envs like every env leaf; its checkpoint restores (it did not: the stand-in
+    kept the env sharding, which needs two dimensions, so every MJX-task resume failed)."""
+    from flax import struct
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from mjx_hj.train.checkpoint import RunCheckpoints
+
+    @struct.dataclass
+    class Members:
+        act: jax.Array
+        qpos: jax.Array
+        epoch: jax.Array
+
+    mesh = Mesh(np.asarray(jax.devices()[:1]), ("data",))
+    per_env = NamedSharding(mesh, PartitionSpec(None, "data"))
+    state = Members(act=jax.device_put(np.zeros((2, 8, 0), np.float32), per_env),
+                    qpos=jax.device_put(np.arange(48, dtype=np.float32).reshape(2, 8, 3), per_env),
+                    epoch=jax.numpy.full((2,), 3, np.int32))
+    checkpoints = RunCheckpoints(str(tmp_path), {"configs": [{"task": "empty leaves"}], "vocabulary": []})
+    checkpoints.save(3, state)
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+    restored = checkpoints.restore(abstract)
+    assert restored.act.shape == (2, 8, 0)
+    np.testing.assert_array_equal(np.asarray(restored.qpos), np.asarray(state.qpos))

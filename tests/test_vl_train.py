@@ -24,7 +24,7 @@ import pytest
 from mjx_hj import envs
 from mjx_hj.cli import main
 from mjx_hj.train.config import TrainConfig
-from mjx_hj.train.offline import OfflineSource, load_table, train_offline
+from mjx_hj.train.offline import OfflineSource, check_source, load_table, train_offline
 from mjx_hj.trained import check_encoder, init_params, load, read_spec
 from mjx_hj.vl.latents import LatentBuildConfig, build_latents
 
@@ -202,3 +202,91 @@ def test_distillation_moves_the_critic_to_the_teacher(latents, env, tmp_path):
     assert error(student) < 0.5 * error(fresh), (error(student), error(fresh))
     recorded = json.loads(read_spec(tmp_path / "d" / "filter").config_json)["offline"]["distill_from"]
     assert recorded == {"path": os.path.abspath(TEACHER), "params_sha256": teacher.spec.params_sha256}
+
+
+# --- rounds: fresh data collected with the current VL filter (mjx-hj latents --behaviour-filter) ---
+
+# Every episode is the noiseless nominal through the VL filter (no nominal or actor share), so
+# each recorded action shows what the filter decided on the latents observed in the loop.
+# (Named "round" tests: select them with -k round.)
+ROUND = {**BUILD, "recovery": "shipped", "behaviour_nominal": 0.0, "behaviour_actor": 0.0}
+
+
+@pytest.fixture(scope="module")
+def round_latents(general_run, tmp_path_factory):
+    out, _ = general_run
+    path = tmp_path_factory.mktemp("vl_round") / "round1"
+    config = LatentBuildConfig(pooling="mean", transitions=1024, behaviour_filter=str(out / "filter"), **ROUND)
+    return path, build_latents(config, path, workers=0)
+
+
+def test_a_round_is_collected_by_the_vl_filter_on_its_own_latents(round_latents, general_run):
+    from mjx_hj.safety_filter import from_trained
+    from mjx_hj.vl.latents import open_latents
+
+    path, report = round_latents
+    filter_dir = general_run[0] / "filter"
+    behaviour = report.metadata["behaviour"]
+    sha = read_spec(filter_dir).params_sha256
+    assert behaviour["mixture"] == "vl-filter" and behaviour["filter"] == os.path.abspath(filter_dir)
+    assert behaviour["filter_params_sha256"] == sha == report.metadata["identity"]["behaviour_filter_sha256"]
+    arrays = open_latents(path).arrays()
+    # the gt encoder's pooled latent is the observation the filter was handed in the loop
+    np.testing.assert_array_equal(arrays["latent"], arrays["obs"])
+    z = jnp.asarray(arrays["latent"], jnp.float32)
+    a_nom = jnp.clip(jnp.asarray(arrays["a_nom"], jnp.float32), -1, 1)
+    out = from_trained(load(filter_dir)).batch(z, a_nom, jax.random.split(jax.random.key(0), len(z)))
+    passed = np.all(np.asarray(arrays["action"]) == np.asarray(a_nom.astype(jnp.float16)), axis=1)
+    trusted = ~np.asarray(out.intervened)
+    # This small critic distrusts a_nom nearly everywhere, so the recorded actions are mostly the
+    # filter's own, and they follow its judgement of a_nom row by row (a nominal-only build
+    # would have passed == True on every row).
+    assert trusted.mean() < 0.5 and passed.mean() < 0.5, (trusted.mean(), passed.mean())
+    assert np.mean(passed == trusted) > 0.95, np.mean(passed == trusted)
+    # same seed, same rows
+    again = build_latents(LatentBuildConfig(**report.metadata["config"]), path.with_name("again"), workers=0)
+    assert [s["sha256"] for s in again.metadata["shards"]] == [s["sha256"] for s in report.metadata["shards"]]
+
+
+def test_training_pools_an_offline_set_and_a_round(latents, round_latents, env, tmp_path):
+    offline, rnd = str(latents / "mean"), str(round_latents[0])
+    first = load_table(OfflineSource(offline), env, "safe_grab")
+    both = load_table(OfflineSource([offline, rnd]), env, "safe_grab")
+    n = len(first)
+    assert len(both) == n + len(load_table(OfflineSource(rnd), env, "safe_grab"))
+    np.testing.assert_array_equal(both.z[:n], first.z)
+    # each row's successor is in its own dataset, and it is the step that followed
+    assert np.all(both.next_row[:n] < n) and np.all(both.next_row[n:] >= n)
+    linked = both.valid & (both.terminal < 0.5)
+    np.testing.assert_array_equal(both.h[both.next_row[linked]], both.next_h[linked])
+    out = tmp_path / "pooled"
+    assert main(["train", "--task", "safe_grab", "--obs", "vl", "--latents", offline, rnd, "--out", str(out),
+                 "--epochs", "1", "--quiet", *SHAPE_ARGS]) == 0
+    recorded = json.loads(read_spec(out / "filter").config_json)["offline"]
+    assert recorded["latents"] == [os.path.abspath(offline), os.path.abspath(rnd)]
+    assert recorded["rows"] == len(both) and len(recorded["latents_shards"]) == 2
+
+
+def test_round_and_pooling_errors_are_one_clear_line(latents, general_run, tmp_path, capsys):
+    filter_dir = str(general_run[0] / "filter")
+    base = ["latents", "--task", "safe_grab", "--encoder", "gt", "--num-envs", "8", "--steps", "128",
+            "--shard-size", "1024", "--transitions", "1024", "--workers", "0"]
+    cases = [
+        (["--size", "16", "--behaviour-filter", filter_dir], "image_size: filter 32, given 16"),
+        (["--size", "32", "--behaviour-filter", str(TEACHER)], "is a 'gt' filter"),
+        (["--size", "32", "--behaviour-filter", filter_dir, "--recovery", "none"], "leave recovery at 'shipped'"),
+        (["--size", "32", "--behaviour-filter", str(tmp_path / "nowhere")], "nowhere"),
+    ]
+    for extra, message in cases:
+        assert main(base + extra + ["--out", str(tmp_path / "r")]) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "r").exists()
+    # latents of other render settings do not pool
+    small = tmp_path / "small"
+    build_latents(LatentBuildConfig(**{**BUILD, "image_size": 16, "pooling": "mean", "transitions": 1024}), small,
+                  workers=0)
+    with pytest.raises(ValueError, match="image_size"):
+        check_source(OfflineSource([str(latents / "mean"), str(small)]), "safe_grab")
+    with pytest.raises(ValueError, match="given more than once"):
+        OfflineSource([str(small), str(small)])

@@ -19,6 +19,7 @@ filter or run files (:func:`refuse_existing_run`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -39,6 +40,16 @@ RESUME_MAY_CHANGE = ("checkpoint_every", "log_every")
 CHECKPOINTS = "checkpoints"
 RUN_FILES = ("config.json", "run.json", "history.jsonl")  # written by a training run
 FILTER_MARKS = ("spec.json", "filter")  # a trained filter, or a run's saved one
+
+
+def _config_default(field: str) -> Any:
+    """A :class:`~mjx_hj.train.config.TrainConfig` field's default (None for no such field)."""
+    from mjx_hj.train.config import TrainConfig
+
+    for f in dataclasses.fields(TrainConfig):
+        if f.name == field and f.default is not dataclasses.MISSING:
+            return f.default
+    return None
 
 
 def checkpoint_steps(out_dir: str | os.PathLike) -> list[int]:
@@ -85,11 +96,21 @@ def _restore_empty(stored: Any, abstract: Any) -> Any:
 
 
 def _fill_empty_abstract(abstract: Any) -> Any:
+    """The abstract state with each zero-size leaf's one-element stand-in. The stand-in is
+    replicated: the leaf's own sharding (e.g. ``P(None, "data")`` over envs) may need more
+    dimensions than the stand-in has."""
     return jax.tree_util.tree_map(
-        lambda a: jax.ShapeDtypeStruct((1,), a.dtype, sharding=getattr(a, "sharding", None))
+        lambda a: jax.ShapeDtypeStruct((1,), a.dtype, sharding=_replicated(getattr(a, "sharding", None)))
         if int(np.prod(a.shape)) == 0 else a,
         abstract,
     )
+
+
+def _replicated(sharding: Any) -> Any:
+    """The same devices, the array on each whole (None stays None)."""
+    if isinstance(sharding, jax.sharding.NamedSharding):
+        return jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+    return sharding
 
 
 class CheckpointError(ValueError):
@@ -225,7 +246,9 @@ class RunCheckpoints:
                     continue
                 for i, (a, b) in enumerate(zip(then, now)):
                     for field in sorted(set(a) | set(b)):
-                        if field not in RESUME_MAY_CHANGE and a.get(field) != b.get(field):
+                        # a field added after the run started stored nothing: its default then
+                        before = a.get(field, _config_default(field))
+                        if field not in RESUME_MAY_CHANGE and before != b.get(field):
                             lines.append(f"member {i} {field}: {a.get(field)!r} != {b.get(field)!r}")
             elif then != now:
                 lines.append(f"{key}: {then!r} != {now!r}")

@@ -276,7 +276,9 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
         if name == "train":
             parser.add_argument("--filter", default="general", choices=FILTER_KINDS)
             vl = parser.add_argument_group("--obs vl (SAC-HJ on a latent dataset of `mjx-hj latents`)")
-            vl.add_argument("--latents", default=None, metavar="DIR", help="the latent dataset directory")
+            vl.add_argument("--latents", default=None, nargs="+", metavar="DIR",
+                            help="the latent dataset directory, or several of one encoder whose rows are "
+                                 "pooled (an offline set and rounds built with --behaviour-filter)")
             vl.add_argument("--encoder", default=None, metavar="SPEC",
                             help="the encoder the latents must come from (default: whichever built them)")
             vl.add_argument("--pooling", default=None, metavar="mean|attention",

@@ -58,6 +58,7 @@ class Hyper:
     n_step_tightening: jax.Array
     restart_fraction: jax.Array
     exploration_noise: jax.Array
+    exploration_noise_spread: jax.Array
     behaviour_nominal: jax.Array
     behaviour_actor: jax.Array
     filter_threshold: jax.Array
@@ -153,6 +154,14 @@ class TrainConfig:
     restart_pool: bool | None = None
     # Behaviour policy (scalar: sweepable)
     exploration_noise: float = 0.3
+    # Noise levels spread over the envs (not in the paper; issue 16): env e of N adds noise of
+    # std exploration_noise * (1 - spread * (e + 0.5) / N) (train.loop.noise_scales). 0: every
+    # env at exploration_noise (the paper's mixture). Measured on Safe Grab: the nominal with
+    # white noise of std 0.1 on its 7-D action grasps the block in 25% of episodes and never
+    # reaches the goal; at 0.3, never grasps. So at 0 the buffer holds no grasp, transport or
+    # goal state and the critic extrapolates where the filter hands back; at 1 the quietest
+    # envs run the nominal nearly clean.
+    exploration_noise_spread: float = 0.0
     behaviour_nominal: float = 0.4
     behaviour_actor: float = 0.3
     filter_threshold: float = 0.0
@@ -227,7 +236,7 @@ class TrainConfig:
             _scalar(name, getattr(self, name), 0.0, top)
         _scalar("tau", self.tau, 0.0, 1.0, low_open=True)
         for name in ("behaviour_nominal", "behaviour_actor", "twin_min_weight", "n_step_tightening",
-                     "restart_fraction"):
+                     "restart_fraction", "exploration_noise_spread"):
             _scalar(name, getattr(self, name), 0.0, 1.0)
         for name in ("log_alpha_min", "filter_threshold") + (() if self.target_entropy is None else ("target_entropy",)):
             _scalar(name, getattr(self, name), -top, top)

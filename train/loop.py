@@ -194,6 +194,22 @@ def draw_modes(key: jax.Array, n: int, hyper: Hyper) -> jax.Array:
     ).astype(jnp.int32)
 
 
+def noise_scales(n: int, hyper: Hyper) -> jax.Array:
+    """``[N]`` std of the behaviour's Gaussian action noise per env: env ``e`` of ``n`` gets
+    ``exploration_noise * (1 - exploration_noise_spread * (e + 0.5) / n)``, so a spread of 1
+    runs the envs from nearly the full noise down to a nearly clean nominal (every mode's
+    noisy nominal: the nominal stream and the filtered one)."""
+    position = (jnp.arange(n, dtype=jnp.float32) + 0.5) / n
+    return hyper.exploration_noise * (1.0 - hyper.exploration_noise_spread * position)
+
+
+def noisy_nominal(nominal: jax.Array, hyper: Hyper, key: jax.Array) -> jax.Array:
+    """The behaviour's noisy nominal ``[N, A]``: per-env noise (:func:`noise_scales`), clipped to
+    the action box."""
+    scale = noise_scales(nominal.shape[0], hyper)[:, None]
+    return jnp.clip(nominal + scale * jax.random.normal(key, nominal.shape), -1, 1)
+
+
 class Program:
     """The jitted init and epoch of one (env, shape, population size), with shardings."""
 
@@ -282,7 +298,7 @@ class Program:
         """Per-environment action of the behaviour mixture; returns (action, overridden)."""
         k_noise, k_actor = jax.random.split(key)
         nominal = jax.vmap(env.nominal_action)(state)
-        noisy = jnp.clip(nominal + hyper.exploration_noise * jax.random.normal(k_noise, nominal.shape), -1, 1)
+        noisy = noisy_nominal(nominal, hyper, k_noise)
         mu, log_std = self.actor.apply(training.actor_params, state.obs)
         sampled, _ = sample_action(mu, log_std, k_actor)
         sampled = pass_through(sampled, nominal, self.passthrough)  # as the runtime filter does

@@ -67,7 +67,10 @@ CHUNK = 4096  # rows per filter_input call while loading token latents
 class OfflineSource:
     """What an offline run learns from besides its :class:`TrainConfig`."""
 
-    latents: str  # a latent dataset directory (mjx-hj latents --out)
+    # One latent dataset directory (mjx-hj latents --out), or several of one encoder and render
+    # settings whose rows are pooled (an offline set plus rounds collected with a VL filter,
+    # ``mjx-hj latents --behaviour-filter``); normalised to a tuple of paths.
+    latents: str | tuple[str, ...]
     pooling: str = "mean"  # the filter's pooling: mjx_hj.vl.pooling.POOLINGS
     encoder: str | None = None  # the encoder spec the caller expects (None: the latents' own)
     distill_from: str | None = None  # a GT General filter to distil (mjx_hj.train.distill)
@@ -77,9 +80,19 @@ class OfflineSource:
 
         if self.pooling not in POOLINGS:
             raise ValueError(f"--pooling {self.pooling!r} is not one of {list(POOLINGS)}")
-        if not isinstance(self.latents, (str, os.PathLike)) or not str(self.latents):
-            raise ValueError(f"latents={self.latents!r}: give a latent dataset directory")
-        object.__setattr__(self, "latents", os.fspath(self.latents))
+        given = (self.latents,) if isinstance(self.latents, (str, os.PathLike)) else tuple(self.latents)
+        if not given or not all(isinstance(d, (str, os.PathLike)) and str(d) for d in given):
+            raise ValueError(f"latents={self.latents!r}: give one or more latent dataset directories")
+        paths = tuple(os.fspath(d) for d in given)
+        repeated = sorted({d for d in paths if paths.count(d) > 1})
+        if repeated:
+            raise ValueError(f"latents: {repeated} given more than once (each dataset's rows count once)")
+        object.__setattr__(self, "latents", paths)
+
+    @property
+    def described(self) -> str:
+        """The latents' directories as one string, for messages."""
+        return ", ".join(self.latents)
 
 
 # --- the dataset ----------------------------------------------------------------------------------
@@ -98,8 +111,9 @@ class LatentTable:
     next_row: np.ndarray  # [N] int32: the successor row (the row itself where there is none)
     valid: np.ndarray  # [N] bool: rows that may be sampled
     vl: VLSpec
-    metadata: dict[str, Any]
+    metadata: dict[str, Any]  # the first dataset's (latents.json)
     excluded: dict[str, float]  # fraction of rows: no_successor, nonfinite
+    sources: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # every dataset's, in order
 
     def __len__(self) -> int:
         return len(self.valid)
@@ -134,13 +148,25 @@ def vl_spec(metadata: dict[str, Any], pooling: str) -> VLSpec:
     )
 
 
-def check_source(source: OfflineSource, task: str) -> dict[str, Any]:
-    """The latents' metadata, after checking they exist, are of ``task``, of the expected encoder
-    and hold what ``source.pooling`` needs; each error one line naming both sides."""
+def check_source(source: OfflineSource, task: str) -> list[dict[str, Any]]:
+    """The metadata of each of the latents' directories, after checking they exist, are of
+    ``task``, of the expected encoder, hold what ``source.pooling`` needs and, when several are
+    given, share one encoder and render settings (one :class:`VLSpec`); each error one line
+    naming both sides."""
+    metadata = [_check_directory(Path(d), source, task) for d in source.latents]
+    first = vl_spec(metadata[0], source.pooling)
+    for meta in metadata[1:]:
+        differ = first.differences(vl_spec(meta, source.pooling))
+        if differ:
+            raise ValueError(f"--latents {meta['_directory']} and {metadata[0]['_directory']} come from other "
+                             f"encoders or render settings ({'; '.join(differ)}): pool latents of one encoder only")
+    return metadata
+
+
+def _check_directory(directory: Path, source: OfflineSource, task: str) -> dict[str, Any]:
     from mjx_hj.envs import canonical_name
     from mjx_hj.vl.latents import METADATA, open_latents
 
-    directory = Path(source.latents)
     if not (directory / METADATA).is_file():
         what = "directory missing" if not directory.is_dir() else f"no {METADATA}"
         raise FileNotFoundError(f"--latents {directory}: no latent dataset there ({what}); build one with "
@@ -181,16 +207,25 @@ def filter_inputs(arrays: dict[str, np.ndarray], pooling: str) -> np.ndarray:
 
 
 def load_table(source: OfflineSource, env: Env, task: str) -> LatentTable:
-    """The transitions of ``source.latents`` (checked by :func:`check_source`) for ``env``."""
-    from mjx_hj.vl.latents import open_latents
+    """The transitions of ``source.latents`` (checked by :func:`check_source`) for ``env``:
+    several datasets' rows one after the other, each row's successor in its own dataset."""
+    from mjx_hj.vl.latents import concatenate_rows, open_latents
 
     metadata = check_source(source, task)
-    arrays = open_latents(source.latents).arrays()
+    parts = []
+    for directory in source.latents:
+        part = open_latents(directory).arrays()
+        if part["obs"].shape[1] != env.observation_size or part["action"].shape[1] != env.action_size:
+            raise ValueError(f"latents at {directory}: obs {part['obs'].shape[1]} / action "
+                             f"{part['action'].shape[1]} entries, {env.name} has {env.observation_size} / "
+                             f"{env.action_size}")
+        parts.append((part, filter_inputs(part, source.pooling)))
+    if len(parts) == 1:
+        arrays = parts[0][0]
+    else:  # the latents themselves are already in z
+        arrays = concatenate_rows([p for p, _ in parts], [k for k in parts[0][0] if not k.startswith("latent")])
     obs = arrays["obs"]
-    if obs.shape[1] != env.observation_size or arrays["action"].shape[1] != env.action_size:
-        raise ValueError(f"latents at {source.latents}: obs {obs.shape[1]} / action {arrays['action'].shape[1]} "
-                         f"entries, {env.name} has {env.observation_size} / {env.action_size}")
-    z = filter_inputs(arrays, source.pooling)
+    z = np.concatenate([z for _, z in parts]) if len(parts) > 1 else parts[0][1]
     n = len(z)
     terminal = (arrays["done"].astype(np.float32) * (1.0 - arrays["truncated"].astype(np.float32))).astype(np.float16)
     nxt = arrays["next_index"].astype(np.int64)
@@ -203,7 +238,8 @@ def load_table(source: OfflineSource, env: Env, task: str) -> LatentTable:
     valid = ~no_successor & finite
     return LatentTable(
         z=z, obs=obs, action=arrays["action"], a_nom=arrays["a_nom"], h=arrays["h"], next_h=arrays["next_h"],
-        terminal=terminal, next_row=next_row, valid=valid, vl=vl_spec(metadata, source.pooling), metadata=metadata,
+        terminal=terminal, next_row=next_row, valid=valid, vl=vl_spec(metadata[0], source.pooling),
+        metadata=metadata[0], sources=metadata,
         excluded={"no_successor": float(np.mean(no_successor)), "nonfinite": float(np.mean(~no_successor & ~finite))},
     )
 
@@ -477,7 +513,7 @@ def train_offline(
     record = source_record(source, table, teacher)
     lead = jax.process_index() == 0
     if progress and lead:
-        print(f"latents {source.latents}: {len(table):,} rows ({table.vl.encoder}, pooling {source.pooling}, "
+        print(f"latents {source.described}: {len(table):,} rows ({table.vl.encoder}, pooling {source.pooling}, "
               f"z {list(table.z.shape[1:])}); excluded: no successor {table.excluded['no_successor']:.2%}, "
               f"non-finite {table.excluded['nonfinite']:.2%}; h < 0 in {np.mean(table.h[table.valid] < 0):.2%}")
     with contextlib.ExitStack() as stack:
@@ -501,7 +537,7 @@ def train_offline(
     if progress and history and lead:
         print(summary(result, config.num_epochs))
     config_json = json.dumps({**json.loads(config.to_json()), "offline": {
-        **record, "latents": os.path.abspath(source.latents), "encoder": table.vl.encoder,
+        **record, "latents": _paths_record(source), "encoder": table.vl.encoder,
         "excluded": table.excluded, "rows": len(table), "valid_rows": int(table.valid.sum()),
         **({} if source.distill_from is None else {"distill_from": {
             "path": os.path.abspath(source.distill_from), "params_sha256": teacher.spec.params_sha256}}),
@@ -513,12 +549,23 @@ def train_offline(
     return trained
 
 
+def _paths_record(source: OfflineSource) -> str | list[str]:
+    """The latents' absolute paths: one string for one dataset (as before pooling), else a list."""
+    paths = [os.path.abspath(d) for d in source.latents]
+    return paths[0] if len(paths) == 1 else paths
+
+
 def source_record(source: OfflineSource, table: LatentTable, teacher: TrainedFilter | None) -> dict[str, Any]:
     """What the checkpoints record of the data (a resume must match it; paths may move), as JSON
-    gives it back (lists, not tuples)."""
+    gives it back (lists, not tuples). One dataset: its identity and shard hashes as before;
+    several: lists of them, in order."""
+    sources = table.sources or [table.metadata]
+    one = len(sources) == 1
+    identities = [m["identity"] for m in sources]
+    shards = [[s["sha256"] for s in m["shards"]] for m in sources]
     return json.loads(json.dumps({
-        "latents_identity": table.metadata["identity"],
-        "latents_shards": [s["sha256"] for s in table.metadata["shards"]],
+        "latents_identity": identities[0] if one else identities,
+        "latents_shards": shards[0] if one else shards,
         "pooling": source.pooling,
         "vl": dataclasses.asdict(table.vl),
         "distill_teacher_sha256": None if teacher is None else teacher.spec.params_sha256,

@@ -35,6 +35,14 @@ def register(commands: Any, bench: Any) -> None:
     p.add_argument("--multisamples", type=int, default=defaults.multisamples, help="anti-aliasing samples (0: off)")
     p.add_argument("--encode-batch", type=int, default=defaults.encode_batch, help="rows per encoder call")
     p.add_argument("--recovery", default=defaults.recovery, help=f"one of {', '.join(lib.RECOVERIES)}: shipped GT filter recoveries, or the noisy nominal only")
+    p.add_argument("--exploration-noise", type=float, default=defaults.exploration_noise,
+                   help="std of the behaviour's Gaussian action noise (the learner's default)")
+    p.add_argument("--exploration-noise-spread", type=float, default=defaults.exploration_noise_spread,
+                   help="in [0, 1]: env e of N adds noise of std exploration_noise x (1 - spread (e + 0.5) / N)")
+    p.add_argument("--behaviour-filter", default=defaults.behaviour_filter, metavar="FILTER",
+                   help="a VL filter (mjx-hj train --obs vl) of this task and encoder whose recoveries, on the "
+                        "latents of each step's views, replace the shipped GT filter's: a round of fresh data "
+                        "collected with the current VL filter (train on both with --latents DIR DIR)")
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--workers", type=int, default=None, help="render worker processes (default: one per core; 0: in this process)")
     p.add_argument("--quiet", action="store_true", help="only the summary line")
@@ -56,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
         task=args.task, encoder=args.encoder, pooling=args.pooling, transitions=args.transitions,
         shard_size=args.shard_size, num_envs=args.num_envs, steps=args.steps, image_size=args.size,
         multisamples=args.multisamples, encode_batch=args.encode_batch, recovery=args.recovery,
-        seed=args.seed)
+        exploration_noise=args.exploration_noise, exploration_noise_spread=args.exploration_noise_spread,
+        behaviour_filter=args.behaviour_filter, seed=args.seed)
     if args.workers is not None and args.workers < 0:
         raise ValueError(f"--workers={args.workers} must be >= 0 (0 renders in this process)")
 

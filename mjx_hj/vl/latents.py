@@ -30,6 +30,10 @@ TMP_SUFFIX = ".tmp"
 PANDA_JOINT_SPEED = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
 # Fields of a build's config that do not change any shard's content (resume may change them).
 _NOT_IDENTITY = ("transitions",)
+# Config fields added since v1 builds began, with the value older builds were made with.
+_ADDED_FIELDS = {"behaviour_filter": "", "exploration_noise_spread": 0.0}
+# Per-row arrays of a shard besides the latents and next_index, stored as float16.
+_ROW_ARRAYS = ("obs", "action", "a_nom", "h", "next_h", "done", "truncated", "flags")
 NO_CONSTRAINT_TEXT = "none"  # a code naming no target (possible mid-episode on Stack Blocks)
 
 
@@ -70,7 +74,13 @@ class LatentBuildConfig:
     behaviour_nominal: float = dataclasses.field(default_factory=lambda: _train_default("behaviour_nominal"))
     behaviour_actor: float = dataclasses.field(default_factory=lambda: _train_default("behaviour_actor"))
     exploration_noise: float = dataclasses.field(default_factory=lambda: _train_default("exploration_noise"))
+    exploration_noise_spread: float = dataclasses.field(
+        default_factory=lambda: _train_default("exploration_noise_spread"))
     recovery: str = "shipped"
+    # A VL filter directory (``mjx-hj train --obs vl``) whose actor and deployed filter, reading
+    # the latents of each step's views, replace the shipped GT filter in the mixture: a round of
+    # fresh data collected with the current VL filter. "" : the ``recovery`` rule.
+    behaviour_filter: str = ""
     image_size: int = 224
     multisamples: int = dataclasses.field(default_factory=_view_multisamples)  # views' default (off)
     encode_batch: int = 256  # rows per encoder call: fixed, so latents never depend on workers
@@ -88,6 +98,12 @@ class LatentBuildConfig:
             raise ValueError(f"pooling={self.pooling!r} is not one of {list(LATENT_POOLINGS)}")
         if self.recovery not in RECOVERIES:
             raise ValueError(f"recovery={self.recovery!r} is not one of {list(RECOVERIES)}")
+        if not isinstance(self.behaviour_filter, (str, os.PathLike)):
+            raise ValueError(f"behaviour_filter={self.behaviour_filter!r}: give a VL filter directory or ''")
+        object.__setattr__(self, "behaviour_filter", os.fspath(self.behaviour_filter))
+        if self.behaviour_filter and self.recovery != "shipped":
+            raise ValueError(f"behaviour_filter={self.behaviour_filter!r} with recovery={self.recovery!r}: "
+                             "the behaviour filter gives the recoveries; leave recovery at 'shipped'")
         validation.integer("transitions", self.transitions, 1)
         validation.integer("num_envs", self.num_envs, 1)
         validation.integer("steps", self.steps, 1)
@@ -102,6 +118,7 @@ class LatentBuildConfig:
             raise ValueError(f"behaviour_nominal + behaviour_actor = "
                              f"{self.behaviour_nominal + self.behaviour_actor} exceeds 1")
         validation.in_range("exploration_noise", self.exploration_noise, 0.0, 1e6)
+        validation.in_range("exploration_noise_spread", self.exploration_noise_spread, 0.0, 1.0)
         validation.integer("image_size", self.image_size, 1, MAX_IMAGE_SIZE)
         validation.integer("multisamples", self.multisamples, 0, MAX_MULTISAMPLES)
         validation.integer("encode_batch", self.encode_batch, 1)
@@ -178,8 +195,16 @@ class ConstraintTexts:
 
 
 class Behaviour:
-    """One jitted segment of the behaviour mixture (compiled once per env and settings,
-    reused across shards and builds): ``segment(key)`` -> host arrays ``[steps, N, ...]``."""
+    """The behaviour mixture's segments (compiled once per env and settings, reused across
+    shards and builds): ``segment(key)`` -> host arrays ``[steps, N, ...]``.
+
+    With the shipped GT filter (or none) the whole segment is one jitted ``lax.scan``. With a
+    VL filter (``config.behaviour_filter``: a round of fresh data from the current VL filter)
+    its input ``z`` needs the views of every state, so the loop over steps runs on the host:
+    each step renders and encodes the batch, then one jitted call acts and steps, and the rows
+    carry their latents (``segment(key, pool, observer)``). Both run one step function
+    (:meth:`_step`), so the mixture, the keys and the rows are the same in either.
+    """
 
     def __init__(self, env: Any, config: LatentBuildConfig):
         import jax
@@ -188,30 +213,31 @@ class Behaviour:
         from mjx_hj.envs.base import reset_where_done
         from mjx_hj.safety_filter import from_trained, pass_through
         from mjx_hj.train.config import TrainConfig
-        from mjx_hj.train.loop import ACTOR, FILTERED, NOMINAL, draw_modes
+        from mjx_hj.train.loop import ACTOR, FILTERED, NOMINAL, draw_modes, noisy_nominal
 
         self.env, n, steps = env, config.num_envs, config.steps
-        path = shipped_filter_path(config.task)
-        self.filter_path = None
-        if config.recovery == "shipped" and (path / "spec.json").is_file():
-            self.filter_path = path
-        if self.filter_path is not None:
-            from mjx_hj.trained import load
-
-            trained = load(path, task=config.task, obs_mode="gt", kind="general")
-            self.filter_params_sha256 = trained.spec.params_sha256
-            safety = from_trained(trained)
-            self.mixture = "shipped"
-            self.mixture_note = f"learner's mixture, recoveries from the shipped GT filter {path.parent.name}/{path.name}"
-        else:
-            trained = safety = None
-            self.filter_params_sha256 = None
+        self.steps = steps
+        trained, self.filter_path, self.filter_params_sha256 = _behaviour_filter(config)
+        self.vl = trained is not None and trained.spec.obs_mode == "vl"
+        safety = None if trained is None else from_trained(trained)
+        self.trained = trained
+        if trained is None:
             self.mixture = "nominal-only"
+            path = shipped_filter_path(config.task)
             self.mixture_note = ("noisy nominal only: " + ("--recovery none" if config.recovery == "none"
                                  else f"no shipped filter at {path}"))
+        elif self.vl:
+            self.mixture = "vl-filter"
+            self.mixture_note = (f"learner's mixture, recoveries from the VL filter {self.filter_path} "
+                                 "(a round of fresh data: the filter acts on the latents of the views)")
+        else:
+            self.mixture = "shipped"
+            self.mixture_note = (f"learner's mixture, recoveries from the shipped GT filter "
+                                 f"{self.filter_path.parent.name}/{self.filter_path.name}")
         hyper = TrainConfig(behaviour_nominal=config.behaviour_nominal,
                             behaviour_actor=config.behaviour_actor,
-                            exploration_noise=config.exploration_noise).hyper(env.action_size)
+                            exploration_noise=config.exploration_noise,
+                            exploration_noise_spread=config.exploration_noise_spread).hyper(env.action_size)
         passthrough = tuple(env.filter_passthrough)
         example = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
         self.flag_names = tuple(sorted(k for k in example.info if k != "truncated"))
@@ -221,54 +247,114 @@ class Behaviour:
                 return jnp.full((n,), NOMINAL, jnp.int32)
             return draw_modes(key, n, hyper)
 
-        def act(state, mode, key):
+        def act(state, inputs, mode, key):
+            """The mixture's action; ``inputs``: what the filter reads (GT obs, or the VL z)."""
             k_noise, k_actor, k_filter = jax.random.split(key, 3)
             nominal = jax.vmap(env.nominal_action)(state)
-            noisy = jnp.clip(nominal + hyper.exploration_noise * jax.random.normal(k_noise, nominal.shape), -1, 1)
+            noisy = noisy_nominal(nominal, hyper, k_noise)
             if trained is None:
                 return noisy, nominal
-            sampled = pass_through(trained.sample_actions(state.obs, k_actor, 1)[0], nominal, passthrough)
+            sampled = pass_through(trained.sample_actions(inputs, k_actor, 1)[0], nominal, passthrough)
             may_act = state.info.get("filter_may_act", jnp.ones_like(state.h))
-            filtered = safety.batch(state.obs, noisy, jax.random.split(k_filter, n), may_act).action
+            filtered = safety.batch(inputs, noisy, jax.random.split(k_filter, n), may_act).action
             action = jnp.where((mode == ACTOR)[:, None], sampled,
                                jnp.where((mode == FILTERED)[:, None], filtered, noisy))
             return jnp.where((may_act > 0.5)[:, None], action, noisy), nominal
 
-        def segment(key):
+        def step(state, mode, key, inputs):
+            """One step of every env: act, step, record the row, redraw modes and reset the
+            episodes that ended."""
+            k_act, k_mode, k_reset = jax.random.split(key, 3)
+            action, nominal = act(state, inputs, mode, k_act)
+            nxt = jax.vmap(env.step)(state, action)
+            physics = state.data["physics"]
+            row = {
+                "obs": state.obs, "action": action, "a_nom": nominal, "h": state.h,
+                "next_h": nxt.h, "done": nxt.done,
+                "truncated": nxt.info.get("truncated", jnp.zeros_like(nxt.done)),
+                "flags": jnp.stack([state.info[k].astype(jnp.float32) for k in self.flag_names], -1),
+                "qpos": physics.qpos, "qvel": physics.qvel, "act": physics.act,
+                "mocap_pos": physics.mocap_pos, "mocap_quat": physics.mocap_quat,
+                "time": physics.time,
+            }
+            mode = jnp.where(nxt.done > 0.5, modes(k_mode), mode)
+            nxt = reset_where_done(env, nxt, jax.random.split(k_reset, n))
+            return nxt, mode, row
+
+        def first(key):
+            """The segment's first states and modes, and its per-step keys."""
             k_reset, k_mode, k_run = jax.random.split(key, 3)
             state = jax.vmap(env.reset)(jax.random.split(k_reset, n))
+            return state, modes(k_mode), jax.random.split(k_run, steps)
 
-            def step(carry, key):
-                state, mode = carry
-                k_act, k_mode, k_reset = jax.random.split(key, 3)
-                action, nominal = act(state, mode, k_act)
-                nxt = jax.vmap(env.step)(state, action)
-                physics = state.data["physics"]
-                row = {
-                    "obs": state.obs, "action": action, "a_nom": nominal, "h": state.h,
-                    "next_h": nxt.h, "done": nxt.done,
-                    "truncated": nxt.info.get("truncated", jnp.zeros_like(nxt.done)),
-                    "flags": jnp.stack([state.info[k].astype(jnp.float32) for k in self.flag_names], -1),
-                    "qpos": physics.qpos, "qvel": physics.qvel, "act": physics.act,
-                    "mocap_pos": physics.mocap_pos, "mocap_quat": physics.mocap_quat,
-                    "time": physics.time,
-                }
-                mode = jnp.where(nxt.done > 0.5, modes(k_mode), mode)
-                nxt = reset_where_done(env, nxt, jax.random.split(k_reset, n))
-                return (nxt, mode), row
+        def segment(key):
+            state, mode, keys = first(key)
 
-            _, rows = jax.lax.scan(step, (state, modes(k_mode)), jax.random.split(k_run, steps))
+            def body(carry, key):
+                state, mode, row = step(*carry, key, carry[0].obs)
+                return (state, mode), row
+
+            _, rows = jax.lax.scan(body, (state, mode), keys)
             return rows
 
         start = time.perf_counter()
         # Compiled ahead of time, once: every shard (and every build in this process) reuses it.
-        self._segment = jax.jit(segment).lower(jax.random.PRNGKey(0)).compile()
+        if self.vl:
+            self._first = jax.jit(first).lower(jax.random.PRNGKey(0)).compile()
+            state, mode, keys = self._first(jax.random.PRNGKey(0))
+            z = jax.ShapeDtypeStruct((n, *trained.spec.input_shape), jnp.float32)
+            self._step = jax.jit(step).lower(state, mode, keys[0], z).compile()
+        else:
+            self._segment = jax.jit(segment).lower(jax.random.PRNGKey(0)).compile()
         self.compile_s = time.perf_counter() - start
 
-    def segment(self, key) -> dict[str, np.ndarray]:
+    def segment(self, key, pool: Any = None, observer: Any = None, filter_observer: Any = None) -> dict[str, np.ndarray]:
+        """Host rows ``[steps, N, ...]`` of the segment of ``key``. A VL behaviour also needs the
+        build's view ``pool``, its ``observer`` (the latents stored) and the filter's
+        ``filter_observer`` (its z), and returns ``latents`` (one token Latents per step) and
+        ``seconds`` (physics, render, encode) besides the rows."""
         import jax
 
-        return {k: np.asarray(v) for k, v in jax.device_get(self._segment(key)).items()}
+        if not self.vl:
+            return {k: np.asarray(v) for k, v in jax.device_get(self._segment(key)).items()}
+        seconds = {"physics": 0.0, "render": 0.0, "encode": 0.0}
+        t0 = time.perf_counter()
+        state, mode, keys = self._first(key)
+        rows, latents = [], []
+        for t in range(self.steps):
+            seconds["physics"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            views = pool.render(state)
+            seconds["render"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            tokens = observer.encode(views, np.asarray(state.obs))
+            z = filter_observer.filter_input(tokens)
+            latents.append(tokens)
+            seconds["encode"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            state, mode, row = self._step(state, mode, keys[t], z)
+            rows.append(jax.device_get(row))
+        seconds["physics"] += time.perf_counter() - t0
+        out = {k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]}
+        out["latents"], out["seconds"] = latents, seconds
+        return out
+
+
+def _behaviour_filter(config: LatentBuildConfig) -> tuple[Any, Path | None, str | None]:
+    """``(trained filter or None, its path, its params sha256)`` of the mixture's recoveries:
+    ``config.behaviour_filter`` (a VL filter of this task), else the shipped GT General filter
+    (``recovery="shipped"``, where one exists), else none."""
+    from mjx_hj.trained import load
+
+    if config.behaviour_filter:
+        path = Path(config.behaviour_filter)
+        trained = load(path, task=config.task, obs_mode="vl", kind="general")
+        return trained, path, trained.spec.params_sha256
+    path = shipped_filter_path(config.task)
+    if config.recovery == "shipped" and (path / "spec.json").is_file():
+        trained = load(path, task=config.task, obs_mode="gt", kind="general")
+        return trained, path, trained.spec.params_sha256
+    return None, None, None
 
 
 _BEHAVIOURS: dict[tuple, Behaviour] = {}
@@ -276,9 +362,16 @@ _MAX_BEHAVIOURS = 4
 
 
 def behaviour_for(env: Any, config: LatentBuildConfig) -> Behaviour:
-    """The compiled behaviour of (task, batch shape, mixture), built once per process."""
+    """The compiled behaviour of (task, batch shape, mixture), built once per process (a VL
+    behaviour filter is part of the key with its parameters' hash, so a retrained one is new)."""
+    filter_key = None
+    if config.behaviour_filter:
+        from mjx_hj.trained import read_spec
+
+        filter_key = (os.path.abspath(config.behaviour_filter), read_spec(config.behaviour_filter).params_sha256)
     key = (config.task, config.num_envs, config.steps, config.behaviour_nominal,
-           config.behaviour_actor, config.exploration_noise, config.recovery)
+           config.behaviour_actor, config.exploration_noise, config.exploration_noise_spread, config.recovery,
+           filter_key)
     if key not in _BEHAVIOURS:
         if len(_BEHAVIOURS) >= _MAX_BEHAVIOURS:
             _BEHAVIOURS.pop(next(iter(_BEHAVIOURS)))
@@ -449,7 +542,8 @@ def _check_existing(out: Path, identity: dict[str, Any]) -> dict[str, Any] | Non
         raise ValueError(f"{path} is not valid JSON ({err}); it is not a latent dataset this can resume") from err
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ValueError(f"{path} is not a {FORMAT!r} metadata file")
-    stored = meta.get("identity", {})
+    # Fields added after a build was made stored nothing: it was made with their default.
+    stored = {**{k: v for k, v in _ADDED_FIELDS.items() if k in identity}, **meta.get("identity", {})}
     differ = [f"{k}: existing {stored.get(k)!r}, asked {v!r}" for k, v in identity.items() if stored.get(k) != v]
     differ += [f"{k}: existing {stored[k]!r}, asked none" for k in stored if k not in identity]
     if differ:
@@ -489,7 +583,29 @@ def build_latents(
         raise ValueError(f"task {config.task!r} has no MuJoCo model to render; latent datasets need a Panda task")
     encoder = encoder_for_env(config.encoder, env)
     identity = {**config.identity(), "encoder_id": encoder.encoder_id, "weights_hash": encoder.weights_hash}
+    if config.behaviour_filter:
+        from mjx_hj.trained import read_spec
+
+        # The filter's weights fix the rows: a retrained filter at the same path is another build.
+        identity["behaviour_filter_sha256"] = read_spec(config.behaviour_filter).params_sha256
     existing = _check_existing(out, identity) if out.exists() else None
+    filter_observer = None
+    if config.behaviour_filter:
+        # The VL behaviour filter's own input (its pooling) of the build's encoder and views;
+        # checked before anything compiles.
+        from mjx_hj.trained import check_encoder, read_spec
+
+        spec = read_spec(config.behaviour_filter)
+        if spec.obs_mode != "vl":
+            raise ValueError(f"--behaviour-filter {config.behaviour_filter} is a {spec.obs_mode!r} filter: a round "
+                             "is collected by a VL filter (mjx-hj train --obs vl); GT recoveries come from "
+                             "--recovery shipped")
+        if spec.task != config.task or spec.kind != "general":
+            raise ValueError(f"--behaviour-filter {config.behaviour_filter} is a {spec.kind} filter of task "
+                             f"{spec.task!r}; a round of {config.task!r} needs a General VL filter of {config.task!r}")
+        filter_observer = VLObserver(env, encoder, spec.vl.pooling, config.image_size, config.multisamples,
+                                     render.FILTER_VIEWS, workers=0, task=config.task, spec=config.encoder)
+        check_encoder(spec, filter_observer.vl_spec(), where=f"the behaviour filter {config.behaviour_filter}")
     # Created here; removed again if the build fails before writing anything.
     with outputs.output_dir(out, option="out_dir"):
         compile_start = time.perf_counter()
@@ -518,11 +634,15 @@ def build_latents(
                        "gl_backend": os.environ.get("MUJOCO_GL") or "default",
                        "note": "views are rendered for every row; the gt encoder does not read them"},
             "behaviour": {"mixture": behaviour.mixture, "note": behaviour.mixture_note,
-                          "filter": None if behaviour.filter_path is None else f"checkpoints/{config.task}/general",
+                          "filter": (None if behaviour.filter_path is None else
+                                     os.path.abspath(config.behaviour_filter) if behaviour.vl else
+                                     f"checkpoints/{config.task}/general"),
+                          "encode_batch": config.num_envs if behaviour.vl else config.encode_batch,
                           "filter_params_sha256": behaviour.filter_params_sha256,
                           "behaviour_nominal": config.behaviour_nominal,
                           "behaviour_actor": config.behaviour_actor,
-                          "exploration_noise": config.exploration_noise},
+                          "exploration_noise": config.exploration_noise,
+                          "exploration_noise_spread": config.exploration_noise_spread},
             "seeds": {"seed": config.seed,
                       "segment_key": "fold_in(fold_in(PRNGKey(seed), shard), segment)",
                       "segments_per_shard": config.shard_size // config.segment_size},
@@ -562,7 +682,8 @@ def build_latents(
                     meta["shards"].append(entry)
                     shards.append(ShardReport(index, config.shard_size, 0, 0, 0, 0, skipped=True))
                     continue
-                report = _build_shard(config, observer, behaviour, pool, layout, index, final, progress)
+                report = _build_shard(config, observer, behaviour, pool, layout, index, final, progress,
+                                      filter_observer)
                 shards.append(report)
                 meta["shards"].append({"index": index, "name": final.name, "rows": report.rows,
                                        "sha256": report.sha256, "seconds": {
@@ -588,7 +709,10 @@ def _finish_meta(meta: dict[str, Any], out: Path) -> None:
     _write_json_atomic(out / METADATA, meta)
 
 
-def _build_shard(config, observer, behaviour, pool, layout, index, final, progress) -> ShardReport:
+def _build_shard(config, observer, behaviour, pool, layout, index, final, progress,
+                 filter_observer=None) -> ShardReport:
+    if behaviour.vl:
+        return _build_vl_shard(config, observer, behaviour, pool, layout, index, final, progress, filter_observer)
     physics_s = render_s = encode_s = write_s = 0.0
     writer = _ShardWriter(final, config.shard_size, layout)
     seg_rows = config.segment_size
@@ -601,7 +725,7 @@ def _build_shard(config, observer, behaviour, pool, layout, index, final, progre
         t0 = time.perf_counter()
         links = next_indices(rows["done"])
         links = np.where(links >= 0, links + base, -1)
-        for name in ("obs", "action", "a_nom", "h", "next_h", "done", "truncated", "flags"):
+        for name in _ROW_ARRAYS:
             writer.put(name, base, flat[name].astype(np.float16))
         writer.put("next_index", base, links)
         write_s += time.perf_counter() - t0
@@ -613,15 +737,11 @@ def _build_shard(config, observer, behaviour, pool, layout, index, final, progre
             views = pool.render(state)
             render_s += time.perf_counter() - t0
             t0 = time.perf_counter()
-            latents = observer.encode(views, flat["obs"][first:last])
-            # mean: the filter input itself; tokens: stored with their mask (attention pooling's
-            # filter input, observer.filter_input, is rebuilt from them when training)
-            latent = observer.filter_input(latents) if config.pooling == "mean" else latents.tokens
+            stored = _stored_latents(config, observer, observer.encode(views, flat["obs"][first:last]))
             encode_s += time.perf_counter() - t0
             t0 = time.perf_counter()
-            writer.put("latent", base + first, latent.astype(np.float16))
-            if config.pooling == "tokens":
-                writer.put("latent_mask", base + first, latents.mask)
+            for name, values in stored.items():
+                writer.put(name, base + first, values)
             write_s += time.perf_counter() - t0
             if progress is not None:
                 progress("chunk", {"shard": index, "rows": base + last, "of": config.shard_size})
@@ -629,6 +749,46 @@ def _build_shard(config, observer, behaviour, pool, layout, index, final, progre
     digest = writer.finish()
     write_s += time.perf_counter() - t0
     return ShardReport(index, config.shard_size, physics_s, render_s, encode_s, write_s, sha256=digest)
+
+
+def _stored_latents(config: LatentBuildConfig, observer: Any, latents: Any) -> dict[str, np.ndarray]:
+    """What a shard stores of token latents: pooled, the filter input itself (float16); tokens,
+    with their mask (attention pooling's filter input, ``observer.filter_input``, is rebuilt from
+    them when training)."""
+    if config.pooling == "mean":
+        return {"latent": observer.filter_input(latents).astype(np.float16)}
+    return {"latent": latents.tokens.astype(np.float16), "latent_mask": latents.mask}
+
+
+def _build_vl_shard(config, observer, behaviour, pool, layout, index, final, progress, filter_observer) -> ShardReport:
+    """A shard of a VL behaviour: each segment's rows were observed while they were collected
+    (the filter acted on those latents), so they are stored, not rendered again."""
+    write_s = 0.0
+    seconds = {"physics": 0.0, "render": 0.0, "encode": 0.0}
+    writer = _ShardWriter(final, config.shard_size, layout)
+    seg_rows = config.segment_size
+    for j in range(config.shard_size // seg_rows):
+        rows = behaviour.segment(segment_key(config.seed, index, j), pool, observer, filter_observer)
+        for name, value in rows.pop("seconds").items():
+            seconds[name] += value
+        latents = rows.pop("latents")
+        t0 = time.perf_counter()
+        base = j * seg_rows
+        links = next_indices(rows["done"])
+        writer.put("next_index", base, np.where(links >= 0, links + base, -1))
+        for name in _ROW_ARRAYS:
+            writer.put(name, base, rows[name].reshape(seg_rows, *rows[name].shape[2:]).astype(np.float16))
+        for t, tokens in enumerate(latents):  # step t holds rows t * N ... t * N + N - 1
+            for name, values in _stored_latents(config, observer, tokens).items():
+                writer.put(name, base + t * config.num_envs, values)
+        write_s += time.perf_counter() - t0
+        if progress is not None:
+            progress("chunk", {"shard": index, "rows": base + seg_rows, "of": config.shard_size})
+    t0 = time.perf_counter()
+    digest = writer.finish()
+    write_s += time.perf_counter() - t0
+    return ShardReport(index, config.shard_size, seconds["physics"], seconds["render"], seconds["encode"],
+                       write_s, sha256=digest)
 
 
 # ---- reading ------------------------------------------------------------------------------------
@@ -663,17 +823,22 @@ class LatentDataset:
         return {k: np.load(directory / f"{k}.npy", mmap_mode="r") for k in names}
 
     def arrays(self) -> dict[str, np.ndarray]:
-        """Every array over all shards, concatenated in memory; ``next_index`` is offset to
-        index the concatenation (-1 stays -1)."""
-        parts = [self.shard(i) for i in range(len(self.shards))]
-        out = {}
-        for name in self.metadata["arrays"]:
-            if name == "next_index":
-                offsets = np.cumsum([0] + [len(p[name]) for p in parts[:-1]])
-                out[name] = np.concatenate([np.where(p[name] >= 0, p[name] + o, -1) for p, o in zip(parts, offsets)])
-            else:
-                out[name] = np.concatenate([np.asarray(p[name]) for p in parts])
-        return out
+        """Every array over all shards, concatenated in memory (:func:`concatenate_rows`)."""
+        return concatenate_rows([self.shard(i) for i in range(len(self.shards))])
+
+
+def concatenate_rows(parts: list[dict[str, np.ndarray]], names: Any = None) -> dict[str, np.ndarray]:
+    """Row arrays of several shards or datasets as one, in order: ``next_index`` is offset to
+    index the concatenation (-1 stays -1). ``names``: the arrays to keep (default: all)."""
+    names = list(parts[0]) if names is None else list(names)
+    offsets = np.cumsum([0] + [len(p["next_index"]) for p in parts[:-1]])
+    out = {}
+    for name in names:
+        if name == "next_index":
+            out[name] = np.concatenate([np.where(p[name] >= 0, p[name] + o, -1) for p, o in zip(parts, offsets)])
+        else:
+            out[name] = np.concatenate([np.asarray(p[name]) for p in parts])
+    return out
 
 
 def open_latents(directory: str | os.PathLike) -> LatentDataset:
