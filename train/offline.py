@@ -111,12 +111,16 @@ class LatentTable:
     next_row: np.ndarray  # [N] int32: the successor row (the row itself where there is none)
     valid: np.ndarray  # [N] bool: rows that may be sampled
     vl: VLSpec
-    metadata: dict[str, Any]  # the first dataset's (latents.json)
+    sources: list[dict[str, Any]]  # every dataset's latents.json (with its "_directory"), in order
     excluded: dict[str, float]  # fraction of rows: no_successor, nonfinite
-    sources: list[dict[str, Any]] = dataclasses.field(default_factory=list)  # every dataset's, in order
 
     def __len__(self) -> int:
         return len(self.valid)
+
+    @property
+    def metadata(self) -> dict[str, Any]:
+        """The first dataset's latents.json (its encoder and render settings are every one's)."""
+        return self.sources[0]
 
     def member_rows(self, codes: np.ndarray | None, vocabulary: tuple[str, ...], indices) -> tuple[np.ndarray, np.ndarray]:
         """``(rows [P, M] int32, counts [P] int32)``: each member's valid rows, padded with its
@@ -132,7 +136,8 @@ class LatentTable:
                 what = "valid rows" if codes is None else (
                     f"valid rows whose constraint code is one_hot({k}) ({vocabulary[k]!r}); train a General "
                     "filter or build latents that hold that constraint alone")
-                raise ValueError(f"latents at {self.metadata['_directory']} have no {what}")
+                where = ", ".join(m["_directory"] for m in self.sources)
+                raise ValueError(f"latents at {where} have no {what}")
         width = max(len(r) for r in chosen)
         table = np.stack([np.concatenate([r, np.full(width - len(r), r[0])]) for r in chosen]).astype(np.int32)
         return table, np.asarray([len(r) for r in chosen], np.int32)
@@ -238,8 +243,7 @@ def load_table(source: OfflineSource, env: Env, task: str) -> LatentTable:
     valid = ~no_successor & finite
     return LatentTable(
         z=z, obs=obs, action=arrays["action"], a_nom=arrays["a_nom"], h=arrays["h"], next_h=arrays["next_h"],
-        terminal=terminal, next_row=next_row, valid=valid, vl=vl_spec(metadata[0], source.pooling),
-        metadata=metadata[0], sources=metadata,
+        terminal=terminal, next_row=next_row, valid=valid, vl=vl_spec(metadata[0], source.pooling), sources=metadata,
         excluded={"no_successor": float(np.mean(no_successor)), "nonfinite": float(np.mean(~no_successor & ~finite))},
     )
 
@@ -559,10 +563,9 @@ def source_record(source: OfflineSource, table: LatentTable, teacher: TrainedFil
     """What the checkpoints record of the data (a resume must match it; paths may move), as JSON
     gives it back (lists, not tuples). One dataset: its identity and shard hashes as before;
     several: lists of them, in order."""
-    sources = table.sources or [table.metadata]
-    one = len(sources) == 1
-    identities = [m["identity"] for m in sources]
-    shards = [[s["sha256"] for s in m["shards"]] for m in sources]
+    one = len(table.sources) == 1
+    identities = [m["identity"] for m in table.sources]
+    shards = [[s["sha256"] for s in m["shards"]] for m in table.sources]
     return json.loads(json.dumps({
         "latents_identity": identities[0] if one else identities,
         "latents_shards": shards[0] if one else shards,

@@ -202,8 +202,9 @@ class Behaviour:
     VL filter (``config.behaviour_filter``: a round of fresh data from the current VL filter)
     its input ``z`` needs the views of every state, so the loop over steps runs on the host:
     each step renders and encodes the batch, then one jitted call acts and steps, and the rows
-    carry their latents (``segment(key, pool, observer)``). Both run one step function
-    (:meth:`_step`), so the mixture, the keys and the rows are the same in either.
+    carry their latents (``segment(key, pool, observer, filter_observer)``). Both run one step
+    function (``step`` in ``__init__``), so the mixture, the keys and the rows are the same in
+    either.
     """
 
     def __init__(self, env: Any, config: LatentBuildConfig):
@@ -220,7 +221,6 @@ class Behaviour:
         trained, self.filter_path, self.filter_params_sha256 = _behaviour_filter(config)
         self.vl = trained is not None and trained.spec.obs_mode == "vl"
         safety = None if trained is None else from_trained(trained)
-        self.trained = trained
         if trained is None:
             self.mixture = "nominal-only"
             path = shipped_filter_path(config.task)
@@ -583,12 +583,6 @@ def build_latents(
         raise ValueError(f"task {config.task!r} has no MuJoCo model to render; latent datasets need a Panda task")
     encoder = encoder_for_env(config.encoder, env)
     identity = {**config.identity(), "encoder_id": encoder.encoder_id, "weights_hash": encoder.weights_hash}
-    if config.behaviour_filter:
-        from mjx_hj.trained import read_spec
-
-        # The filter's weights fix the rows: a retrained filter at the same path is another build.
-        identity["behaviour_filter_sha256"] = read_spec(config.behaviour_filter).params_sha256
-    existing = _check_existing(out, identity) if out.exists() else None
     filter_observer = None
     if config.behaviour_filter:
         # The VL behaviour filter's own input (its pooling) of the build's encoder and views;
@@ -596,6 +590,8 @@ def build_latents(
         from mjx_hj.trained import check_encoder, read_spec
 
         spec = read_spec(config.behaviour_filter)
+        # The filter's weights fix the rows: a retrained filter at the same path is another build.
+        identity["behaviour_filter_sha256"] = spec.params_sha256
         if spec.obs_mode != "vl":
             raise ValueError(f"--behaviour-filter {config.behaviour_filter} is a {spec.obs_mode!r} filter: a round "
                              "is collected by a VL filter (mjx-hj train --obs vl); GT recoveries come from "
@@ -606,6 +602,7 @@ def build_latents(
         filter_observer = VLObserver(env, encoder, spec.vl.pooling, config.image_size, config.multisamples,
                                      render.FILTER_VIEWS, workers=0, task=config.task, spec=config.encoder)
         check_encoder(spec, filter_observer.vl_spec(), where=f"the behaviour filter {config.behaviour_filter}")
+    existing = _check_existing(out, identity) if out.exists() else None
     # Created here; removed again if the build fails before writing anything.
     with outputs.output_dir(out, option="out_dir"):
         compile_start = time.perf_counter()
@@ -711,44 +708,59 @@ def _finish_meta(meta: dict[str, Any], out: Path) -> None:
 
 def _build_shard(config, observer, behaviour, pool, layout, index, final, progress,
                  filter_observer=None) -> ShardReport:
-    if behaviour.vl:
-        return _build_vl_shard(config, observer, behaviour, pool, layout, index, final, progress, filter_observer)
-    physics_s = render_s = encode_s = write_s = 0.0
+    """One shard: each segment's rows, then their latents, rendered and encoded here in fixed
+    batches of ``encode_batch``; or, for a VL behaviour, stored as observed while the filter
+    acted on them (nothing is rendered again)."""
+    seconds = dict.fromkeys(("physics", "render", "encode", "write"), 0.0)
     writer = _ShardWriter(final, config.shard_size, layout)
     seg_rows = config.segment_size
     for j in range(config.shard_size // seg_rows):
-        t0 = time.perf_counter()
-        rows = behaviour.segment(segment_key(config.seed, index, j))
-        flat = {k: v.reshape(seg_rows, *v.shape[2:]) for k, v in rows.items()}
         base = j * seg_rows
-        physics_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if behaviour.vl:
+            rows = behaviour.segment(segment_key(config.seed, index, j), pool, observer, filter_observer)
+            for name, value in rows.pop("seconds").items():
+                seconds[name] += value
+            observed = rows.pop("latents")
+        else:
+            rows = behaviour.segment(segment_key(config.seed, index, j))
+            seconds["physics"] += time.perf_counter() - t0
+        flat = {k: v.reshape(seg_rows, *v.shape[2:]) for k, v in rows.items()}
         t0 = time.perf_counter()
         links = next_indices(rows["done"])
-        links = np.where(links >= 0, links + base, -1)
+        writer.put("next_index", base, np.where(links >= 0, links + base, -1))
         for name in _ROW_ARRAYS:
             writer.put(name, base, flat[name].astype(np.float16))
-        writer.put("next_index", base, links)
-        write_s += time.perf_counter() - t0
+        if behaviour.vl:
+            for t, tokens in enumerate(observed):  # step t holds rows t * N ... t * N + N - 1
+                for name, values in _stored_latents(config, observer, tokens).items():
+                    writer.put(name, base + t * config.num_envs, values)
+            seconds["write"] += time.perf_counter() - t0
+            if progress is not None:
+                progress("chunk", {"shard": index, "rows": base + seg_rows, "of": config.shard_size})
+            continue
+        seconds["write"] += time.perf_counter() - t0
         for first in range(0, seg_rows, config.encode_batch):
             last = min(seg_rows, first + config.encode_batch)
             t0 = time.perf_counter()
             state = types.SimpleNamespace(**{k: flat[k][first:last] for k in
                                              ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "time")})
             views = pool.render(state)
-            render_s += time.perf_counter() - t0
+            seconds["render"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             stored = _stored_latents(config, observer, observer.encode(views, flat["obs"][first:last]))
-            encode_s += time.perf_counter() - t0
+            seconds["encode"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             for name, values in stored.items():
                 writer.put(name, base + first, values)
-            write_s += time.perf_counter() - t0
+            seconds["write"] += time.perf_counter() - t0
             if progress is not None:
                 progress("chunk", {"shard": index, "rows": base + last, "of": config.shard_size})
     t0 = time.perf_counter()
     digest = writer.finish()
-    write_s += time.perf_counter() - t0
-    return ShardReport(index, config.shard_size, physics_s, render_s, encode_s, write_s, sha256=digest)
+    seconds["write"] += time.perf_counter() - t0
+    return ShardReport(index, config.shard_size, seconds["physics"], seconds["render"], seconds["encode"],
+                       seconds["write"], sha256=digest)
 
 
 def _stored_latents(config: LatentBuildConfig, observer: Any, latents: Any) -> dict[str, np.ndarray]:
@@ -758,37 +770,6 @@ def _stored_latents(config: LatentBuildConfig, observer: Any, latents: Any) -> d
     if config.pooling == "mean":
         return {"latent": observer.filter_input(latents).astype(np.float16)}
     return {"latent": latents.tokens.astype(np.float16), "latent_mask": latents.mask}
-
-
-def _build_vl_shard(config, observer, behaviour, pool, layout, index, final, progress, filter_observer) -> ShardReport:
-    """A shard of a VL behaviour: each segment's rows were observed while they were collected
-    (the filter acted on those latents), so they are stored, not rendered again."""
-    write_s = 0.0
-    seconds = {"physics": 0.0, "render": 0.0, "encode": 0.0}
-    writer = _ShardWriter(final, config.shard_size, layout)
-    seg_rows = config.segment_size
-    for j in range(config.shard_size // seg_rows):
-        rows = behaviour.segment(segment_key(config.seed, index, j), pool, observer, filter_observer)
-        for name, value in rows.pop("seconds").items():
-            seconds[name] += value
-        latents = rows.pop("latents")
-        t0 = time.perf_counter()
-        base = j * seg_rows
-        links = next_indices(rows["done"])
-        writer.put("next_index", base, np.where(links >= 0, links + base, -1))
-        for name in _ROW_ARRAYS:
-            writer.put(name, base, rows[name].reshape(seg_rows, *rows[name].shape[2:]).astype(np.float16))
-        for t, tokens in enumerate(latents):  # step t holds rows t * N ... t * N + N - 1
-            for name, values in _stored_latents(config, observer, tokens).items():
-                writer.put(name, base + t * config.num_envs, values)
-        write_s += time.perf_counter() - t0
-        if progress is not None:
-            progress("chunk", {"shard": index, "rows": base + seg_rows, "of": config.shard_size})
-    t0 = time.perf_counter()
-    digest = writer.finish()
-    write_s += time.perf_counter() - t0
-    return ShardReport(index, config.shard_size, seconds["physics"], seconds["render"], seconds["encode"],
-                       write_s, sha256=digest)
 
 
 # ---- reading ------------------------------------------------------------------------------------
