@@ -4,6 +4,7 @@
         --ckpt checkpoints/safe_grab/general --out runs/eval/safe_grab_general
     mjx-hj eval --task safe_grab --filter nominal --out runs/eval/safe_grab_nominal
     mjx-hj eval --task safe_grab --filter general --ckpt C --protocol constraint --out DIR
+    mjx-hj eval --task safe_grab --filter oracle --out DIR   (the lookahead oracle: the simulator as critic)
     mjx-hj eval --task safe_grab --obs vl --checkpoint C --scenes 4 --out DIR   # a VL filter, live views
     mjx-hj report runs/eval/*          # paper Table 1 / Table 5 layout, ours (paper)
     mjx-hj bench filter [--json]       # paper Table 4 rows at batch 1
@@ -103,7 +104,8 @@ def register(commands: Any, bench: Any) -> None:
     p = commands.add_parser("eval", help="evaluate nominal / General / Single filters on fixed scenes")
     p.add_argument("--task", required=True, help="safe_grab, safe_wipe, stack_blocks_3, stack_blocks_4, drifting_boat")
     p.add_argument("--filter", default=None, choices=protocols.FILTER_CHOICES,
-                   help="default: the kind the checkpoint holds (nominal without --ckpt)")
+                   help="default: the kind the checkpoint holds (nominal without --ckpt); oracle: the "
+                   "runtime filter with the simulator as critic, c h(step(s, a)), no --ckpt (mjx_hj.eval.oracle)")
     p.add_argument(
         "--selection",
         nargs="+",

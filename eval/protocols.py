@@ -46,13 +46,15 @@ from mjx_hj.eval.rollout import (
     rollout,
     worst_episodes,
 )
+from mjx_hj.eval.oracle import ORACLE_KIND, LookaheadOracle, OraclePolicy
 from mjx_hj.eval.vl_rollout import VLFilteredPolicy, evaluate_vl, vl_rollout
 from mjx_hj.outputs import check_output_dir, output_dir
 from mjx_hj.safety_filter import FILTER_KINDS
 from mjx_hj.trained import OBS_MODES, TrainedFilter
 
 PROTOCOLS: tuple[str, ...] = ("main", "constraint")
-FILTER_CHOICES: tuple[str, ...] = ("nominal",) + FILTER_KINDS  # what ``mjx-hj eval --filter`` takes
+FILTER_CHOICES: tuple[str, ...] = ("nominal",) + FILTER_KINDS + (ORACLE_KIND,)  # what ``mjx-hj eval --filter`` takes
+UNTRAINED: tuple[str, ...] = ("nominal", ORACLE_KIND)  # the rows that need no checkpoint
 # The files an evaluation writes into its run directory (glob patterns); a new run there
 # removes the previous run's before writing its own.
 RUN_FILES: tuple[str, ...] = ("results.json", "results.md", "episodes_*.npz", "h_*.png", "video_*.mp4")
@@ -171,7 +173,8 @@ def require_renderer() -> None:
 class EvalRequest:
     """What one ``mjx-hj eval`` run evaluates and where it writes; validated on construction.
 
-    ``filter_kind`` is ``"nominal"`` or a trained kind (:data:`mjx_hj.safety_filter.FILTER_KINDS`, needs
+    ``filter_kind`` is ``"nominal"``, ``"oracle"`` (the lookahead oracle, :mod:`mjx_hj.eval.oracle`;
+    no ``ckpt``) or a trained kind (:data:`mjx_hj.safety_filter.FILTER_KINDS`, needs
     ``ckpt``), ``None``: the kind the checkpoint holds (the nominal without one); each selection mode
     gives one row. ``obs`` ``None`` is the task's default (:func:`default_obs_mode`); ``"vl"``
     observes through the filter's encoder (live views, :class:`mjx_hj.vl.observe.VLObserver`). ``constraint`` sets one constraint for every scene (``None``:
@@ -225,9 +228,11 @@ class EvalRequest:
             )
         if self.protocol == "constraint" and self.constraint is not None:
             raise ValueError("--protocol constraint draws its own one-object constraints; drop --constraint")
-        if self.filter_kind == "nominal" and self.ckpt:
-            raise ValueError("--ckpt is not used with --filter nominal (drop it or pick general/single)")
-        if self.filter_kind != "nominal" and not self.ckpt:
+        if self.filter_kind in UNTRAINED and self.ckpt:
+            raise ValueError(f"--ckpt is not used with --filter {self.filter_kind} (drop it or pick general/single)")
+        if self.filter_kind == ORACLE_KIND and self.obs == "vl":
+            raise ValueError("--filter oracle reads the simulator, not views: drop --obs vl")
+        if self.filter_kind not in UNTRAINED and not self.ckpt:
             raise ValueError(f"--filter {self.filter_kind} needs --ckpt PATH (a trained {self.filter_kind} filter)")
         if self.suite is not None:
             self._check_suite()
@@ -236,7 +241,7 @@ class EvalRequest:
         from mjx_hj.envs import ood
 
         ood.suite(self.suite, canonical_name(self.task))  # unknown suite / task: lists the accepted ones
-        if self.filter_kind != "nominal" and self.obs_mode != "vl":
+        if self.filter_kind not in UNTRAINED and self.obs_mode != "vl":
             raise ValueError(
                 f"--suite {self.suite} is for VL filters (--obs vl): a {self.obs_mode} filter's constraint "
                 "code has no entry for the suite's unseen objects (or --filter nominal for the nominal only)"
@@ -280,12 +285,15 @@ class ProtocolResult:
 
 
 def policy_for(
-    env: Env, safety_filter: safety.SafetyFilter | None, observer: Any = None
+    env: Env, safety_filter: safety.SafetyFilter | LookaheadOracle | None, observer: Any = None
 ) -> Policy | VLFilteredPolicy:
     """The nominal alone (``None``) or the nominal passed through ``safety_filter`` on ``env``,
-    reading the GT observation, or ``observer``'s ``z`` (a :class:`mjx_hj.vl.observe.VLObserver`)."""
+    reading the GT observation, or ``observer``'s ``z`` (a :class:`mjx_hj.vl.observe.VLObserver`);
+    a :class:`~mjx_hj.eval.oracle.LookaheadOracle` reads the simulator itself."""
     if safety_filter is None:
         return NominalPolicy(env)
+    if isinstance(safety_filter, LookaheadOracle):
+        return OraclePolicy(env, safety_filter)
     if observer is None:
         return FilteredPolicy(env, safety_filter)
     return VLFilteredPolicy(env, safety_filter, observer)
@@ -394,7 +402,7 @@ class RowSpec:
     """One results row to evaluate: the nominal (``safety_filter=None``) or a filter of ``filter_kind``."""
 
     filter_kind: str
-    safety_filter: safety.SafetyFilter | None = None
+    safety_filter: safety.SafetyFilter | LookaheadOracle | None = None
     obs: str | None = None  # the filter's observation mode (None for the nominal)
     observer: Any = None  # obs "vl": the filter's VLObserver (mjx_hj.vl.observe)
 
@@ -652,7 +660,7 @@ def run_eval(request: EvalRequest, log: Log = _silent) -> Results:
     check_output_dir(request.out)
     env = request.make_env()
     trained = None
-    if request.filter_kind != "nominal":
+    if request.filter_kind not in UNTRAINED:
         trained = load_checkpoint(request.ckpt)
         check_checkpoint(
             trained.spec, request.task, request.obs_mode, request.filter_kind, env, f"checkpoint {request.ckpt!r}"
@@ -667,7 +675,12 @@ def run_eval(request: EvalRequest, log: Log = _silent) -> Results:
     try:
         if (request.films and env.mj_model is not None) or (observer is not None and observer.needs_views):
             require_renderer()
-        if trained is None:
+        if request.filter_kind == ORACLE_KIND:
+            specs = [
+                RowSpec(ORACLE_KIND, LookaheadOracle(filter_config(request.task, s, request.overrides)), request.obs_mode)
+                for s in request.selections
+            ]
+        elif trained is None:
             specs = [RowSpec("nominal")]
         else:
             specs = [

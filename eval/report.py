@@ -29,6 +29,10 @@ from mjx_hj import outputs
 from mjx_hj.hardware import hardware_info, package_versions
 
 METRICS = ("SR", "CR", "OC", "IR")
+# A results row's "filter": the nominal, the trained kinds (mjx_hj.safety_filter.FILTER_KINDS;
+# this module stays free of jax) and the lookahead oracle (mjx_hj.eval.oracle.ORACLE_KIND);
+# tests/test_oracle.py checks that the three agree.
+ROW_FILTERS = ("nominal", "general", "single", "oracle")
 PAPER_TASKS = ("safe_grab", "safe_wipe", "stack_blocks_3", "stack_blocks_4")
 TASK_TITLES = {
     "safe_grab": "Safe Grab",
@@ -222,7 +226,7 @@ RESULTS_SCHEMA: dict[str, Any] = {
                 "type": "object",
                 "required": ["filter", "selection", "SR", "CR", "OC", "IR", "episodes"],
                 "properties": {
-                    "filter": {"enum": ["nominal", "general", "single"]},
+                    "filter": {"enum": list(ROW_FILTERS)},
                     "selection": {"enum": ["sampling", "direct", None]},
                     "obs": {"enum": ["gt", "vl", "toy", None]},
                     "protocol": {"enum": ["main", "constraint"]},  # absent: main
