@@ -30,9 +30,10 @@ from mjx_hj import safety_filter as safety
 from mjx_hj.envs.base import Env, State
 from mjx_hj.eval.rollout import filtered_output
 from mjx_hj.safety_filter import FilterOutput
+from mjx_hj.train.config import TrainConfig
 
 ORACLE_KIND = "oracle"  # the results row's "filter" value
-DEFAULT_COST_SCALE = 0.1  # train.config.TrainConfig.cost_scale's default (paper: 0.1)
+DEFAULT_COST_SCALE: float = TrainConfig.cost_scale  # the learner's default critic units (paper: 0.1)
 
 
 @dataclasses.dataclass(frozen=True)

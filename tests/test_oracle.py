@@ -56,6 +56,11 @@ def test_oracle_is_myopic_where_holding_still_is_not_safe():
     assert oracle.metrics.IR > 0
 
 
+# Heavy: compiling the oracle's vmapped MJX step inside the Safe Grab rollout takes ~6 min on 2
+# cores, and a full default run with it in the same process ended in an XLA compile segfault in
+# a later module (tests/test_vl_train.py, session 13); the toy tests above cover the oracle's
+# code path in the default tier.
+@pytest.mark.heavy
 def test_oracle_keeps_h_nonnegative_where_the_nominal_collides(safe_grab):
     nominal = evaluate(safe_grab, NominalPolicy(safe_grab), seed=7, scenes=SCENES)
     collided = [i for i, s in enumerate(nominal.summaries) if s.collided]
