@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mjx_hj import safety_filter as safety
+from mjx_hj import validation
 from mjx_hj.envs.base import Env, State
 from mjx_hj.eval.rollout import filtered_output
 from mjx_hj.safety_filter import FilterOutput
@@ -44,8 +45,7 @@ class LookaheadOracle:
     cost_scale: float = DEFAULT_COST_SCALE
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.cost_scale, (int, float)) and self.cost_scale > 0):
-            raise ValueError(f"cost_scale must be > 0 (the critic's units), got {self.cost_scale!r}")
+        validation.in_range("cost_scale", self.cost_scale, 0.0, low_open=True)  # the critic's units
 
 
 def lookahead_critic(env: Env, state: State, cost_scale: float) -> safety.FunctionCritic:

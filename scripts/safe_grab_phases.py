@@ -15,8 +15,10 @@ import mjx_hj  # noqa: F401  (XLA flags before jax)
 
 import argparse
 import collections
+import functools
 import json
 
+import jax
 import numpy as np
 
 from mjx_hj import envs, safety_filter as safety, trained
@@ -31,10 +33,8 @@ def phases(env, traj) -> list[str]:
     """The last phase each episode of a ``keep_states`` trajectory reached (:data:`PHASES`)."""
     states, valid = traj.states, np.asarray(traj.valid)
     held = np.asarray(states.data["latched"]) >= 0
-    physics = states.data["physics"]
-    block = np.asarray(physics.xpos[..., env._block_body, :2])
-    goal = np.asarray(physics.mocap_pos[..., env._goal_mocap, :2])
-    at_goal = np.all(np.abs(block - goal) < env.config.goal_half + 0.01, axis=-1)
+    over_goal = jax.vmap(jax.vmap(functools.partial(env.block_over_goal, margin=0.01)))
+    at_goal = np.asarray(over_goal(states.data["physics"]))
     success = np.asarray(traj.info["task_score"]) > 0.5
     out = []
     for e in range(valid.shape[0]):

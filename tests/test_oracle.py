@@ -7,7 +7,6 @@ import mjx_hj  # noqa: F401
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -16,7 +15,7 @@ from mjx_hj.cli import main
 from mjx_hj.envs import make
 from mjx_hj.eval import protocols, report
 from mjx_hj.eval.oracle import ORACLE_KIND, LookaheadOracle, OraclePolicy, lookahead_critic
-from mjx_hj.eval.rollout import NominalPolicy, evaluate, scene_keys
+from mjx_hj.eval.rollout import NominalPolicy, evaluate
 
 SCENES = 3
 PERTURBATIONS = 12  # fewer than the preset's 100: the same rule, CPU-sized
