@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Here (not on the device): fetch what a device call carries, into the two ignored folders
 #   .whl/  cp312 wheels of the packages the device image may lack (mujoco pinned as in
-#          pyproject.toml; MJX's 13 MB of test meshes stripped so that wheels + repository stay
+#          pyproject.toml; MJX's test meshes, 6.5 MB of its 7.3 MB wheel, stripped so that wheels + repository stay
 #          under the 64 MiB a call may carry);
 #   .gl/   the libEGL/libglvnd debs of the device README (headless MuJoCo rendering).
 # scripts/gpu_env.sh (on the device) installs only the wheels the image does not already provide.
