@@ -15,24 +15,22 @@ plat="--only-binary=:all: --python-version 3.12 --implementation cp --platform m
       --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64
       --platform manylinux1_x86_64 --platform any"
 # No tensorstore (22 MB; orbax needs it): it would not fit beside the repository, and the image
-# has had it; gpu_env.sh stops with the list of what is missing if not.
-python3 -m pip download -q --no-deps $plat -d .whl \
-  mujoco==4.0.1 mujoco-core==4.0.1 mujoco-mjx==3.17.0 pyopengl glfw trimesh etils absl-py \
-  flax optax orbax-checkpoint brax jaxopt ml-collections msgpack treescope humanize simplejson \
-  aiofiles prometheus-client tensorboardx imageio matplotlib kiwisolver contourpy cycler pyparsing python-dateutil
-tmp=$(mktemp -d); mjx=$(ls .whl/mujoco_mjx-*.whl)
-(cd "$tmp" && python3 -m zipfile -e "$OLDPWD/$mjx" . && rm -rf mujoco/mjx/test_data \
-  && sed -i '/mujoco\/mjx\/test_data/d' mujoco_mjx-*.dist-info/RECORD)
-rm "$mjx" && python3 - "$tmp" "$mjx" <<'PY'
+# has had it; gpu_env.sh stops with the list of what is missing if not. The package list and
+# its versions: scripts/gpu_wheels_needed.py (from pyproject.toml).
+python3 -m pip download -q --no-deps $plat -d .whl $(python3 scripts/gpu_wheels_needed.py --download-specs)
+python3 - .whl/mujoco_mjx-*.whl <<'PY'
 import os, sys, zipfile
-root, out = sys.argv[1], sys.argv[2]
-with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as z:
-    for d, _, files in os.walk(root):
-        for f in files:
-            p = os.path.join(d, f)
-            z.write(p, os.path.relpath(p, root))
+wheel = sys.argv[1]; test_data = "mujoco/mjx/test_data/"
+with zipfile.ZipFile(wheel) as src, zipfile.ZipFile(wheel + ".tmp", "w", zipfile.ZIP_DEFLATED) as out:
+    for item in src.infolist():
+        if item.filename.startswith(test_data):
+            continue
+        data = src.read(item)
+        if item.filename.endswith(".dist-info/RECORD"):
+            data = b"".join(line for line in data.splitlines(True) if not line.startswith(test_data.encode()))
+        out.writestr(item, data)
+os.replace(wheel + ".tmp", wheel)
 PY
-rm -rf "$tmp"
 o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64'
 mkdir -p /tmp/amd64/partial && apt-get $o update > /dev/null
 (cd .gl && apt-get $o download libvulkan1 libegl1 libglvnd0 libopengl0 libgl1 libglx0 libgles2 2> /dev/null)
