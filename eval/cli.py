@@ -50,6 +50,7 @@ def request_from_args(args: argparse.Namespace) -> protocols.EvalRequest:
             perturbation_std=args.sigma,
             n_actor_samples=args.n_actor,
             n_perturbations=args.n_perturb,
+            fallback=args.fallback,
         ),
         batch_size=args.batch_size,
         videos=args.videos,
@@ -134,6 +135,13 @@ def register(commands: Any, bench: Any) -> None:
     p.add_argument("--sigma", type=float, default=None, help="override the perturbation std")
     p.add_argument("--n-actor", dest="n_actor", type=int, default=None, help="actor samples N")
     p.add_argument("--n-perturb", dest="n_perturb", type=int, default=None, help="perturbations M")
+    p.add_argument(
+        "--fallback",
+        choices=safety.FALLBACKS,
+        default=None,
+        help="sampling with no qualifying candidate: actor_mean (the paper's, the presets') or "
+        "best_q (the highest-scored candidate, the actor mean among them)",
+    )
     p.add_argument("--batch-size", dest="batch_size", type=int, default=None, help="scenes per jitted batch (>= 1)")
     p.add_argument("--videos", type=int, default=0, help="MP4s of the N worst episodes per row")
     p.add_argument(

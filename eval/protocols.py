@@ -84,6 +84,7 @@ class FilterOverrides:
     perturbation_std: float | None = None
     n_actor_samples: int | None = None
     n_perturbations: int | None = None
+    fallback: str | None = None  # FilterConfig validates it (safety_filter.FALLBACKS)
 
     def __post_init__(self) -> None:
         for option, value in (("--epsilon", self.epsilon), ("--sigma", self.perturbation_std)):

@@ -10,7 +10,8 @@ At each step the nominal policy proposes ``a_nom``; the learned critic judges it
     sampling-approximated program ``argmin_a ||a - a_nom||^2  s.t.  Q(z, a) > epsilon`` over
     ``N`` actor samples and ``M`` Gaussian perturbations of ``a_nom`` (clipped to
     ``[-1, 1]``), all scored in one batched critic call; if no candidate qualifies, the
-    actor's mean action;
+    actor's mean action (``fallback="actor_mean"``, the paper's), or the candidate the critic
+    scores highest, the actor mean among them (``fallback="best_q"``);
   * ``"direct"`` (direct switching, the paper's "Actor"): the actor's mean action;
 
 - **pass-through dimensions** (``passthrough``, e.g. the gripper of Safe Grab; on Stack Blocks
@@ -54,6 +55,11 @@ from mjx_hj import validation
 
 Selection = Literal["sampling", "direct"]
 SELECTIONS: tuple[str, ...] = ("sampling", "direct")
+# What minimum-deviation selection runs when no candidate qualifies: the actor's mean (the
+# paper's), or the candidate the critic scores highest, the actor mean among them (a closer
+# approximation of the paper's pi_safe = argmax_a Q(z, a), of which the actor is a learned one).
+Fallback = Literal["actor_mean", "best_q"]
+FALLBACKS: tuple[str, ...] = ("actor_mean", "best_q")
 # The filter kinds: one General critic for every constraint, or Single critics (one per atomic
 # constraint) composed at run time. The one home of the tuple (specs, configs and CLIs import it).
 FILTER_KINDS: tuple[str, ...] = ("general", "single")
@@ -110,6 +116,7 @@ class FilterConfig:
     perturbation_std: float = 0.2  # sigma of the Gaussian perturbations of a_nom
     respect_may_act: bool = True  # gate on info["filter_may_act"]
     passthrough: tuple[int, ...] = ()  # action entries always taken from a_nom (e.g. the gripper)
+    fallback: Fallback = "actor_mean"  # sampling, no candidate qualifies: see FALLBACKS
 
     def __post_init__(self) -> None:
         validation.finite("epsilon", self.epsilon)
@@ -119,6 +126,8 @@ class FilterConfig:
             )
         if self.selection not in SELECTIONS:
             raise ValueError(f"unknown selection {self.selection!r}; accepted: {list(SELECTIONS)}")
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"unknown fallback {self.fallback!r}; accepted: {list(FALLBACKS)}")
         validation.integer("n_actor_samples", self.n_actor_samples, 0)
         validation.integer("n_perturbations", self.n_perturbations, 0)
         if self.selection == "sampling" and self.n_actor_samples + self.n_perturbations == 0:
@@ -137,12 +146,16 @@ class FilterConfig:
 # samples and 100 perturbations of a_nom on Stack Blocks, 100 perturbations only on Safe Grab
 # and Safe Wipe. epsilon and sigma are not given in the paper: ours are in critic units
 # (0.1 x h), about 2 cm of clearance for the avoid tasks and a tenth of the 4.95 cm slack for
-# Stack Blocks; tune them with `mjx-hj eval --epsilon/--sigma`.
+# Stack Blocks; tune them with `mjx-hj eval --epsilon/--sigma`. The fallback is the paper's
+# actor mean except on Stack Blocks-4, whose shipped actor barely moves (0.3 mm a step) while
+# its critic ranks the candidates well: best_q lifts its General filter from SR 0.00 / OC 0.06
+# to SR 0.86 / OC 1.00 on the 50 fixed scenes, where on the other tasks it changes little or
+# costs (Stack Blocks-3 General SR 0.94 -> 0.86; RESULTS.md, "The fallback").
 PRESETS: dict[str, FilterConfig] = {
     "safe_grab": FilterConfig(epsilon=0.002, n_actor_samples=0, perturbation_std=0.2),
     "safe_wipe": FilterConfig(epsilon=0.002, n_actor_samples=0, perturbation_std=0.2),
     "stack_blocks_3": FilterConfig(epsilon=0.0005, perturbation_std=0.2),
-    "stack_blocks_4": FilterConfig(epsilon=0.0005, perturbation_std=0.2),
+    "stack_blocks_4": FilterConfig(epsilon=0.0005, perturbation_std=0.2, fallback="best_q"),
     "drifting_boat": FilterConfig(epsilon=0.01, perturbation_std=0.3),  # toy env, h in metres
 }
 
@@ -239,7 +252,10 @@ def min_deviation_action(
     draws of ``clip(a_nom + sigma * N(0, I), -1, 1)``; they are scored in one batched critic
     call. Candidates with a non-finite score or non-finite entries never qualify. Returns
     ``(action, found)``: the closest qualifying candidate, or with ``found = False`` the
-    actor's mean action (the hold action, :func:`hold_action`, where the mean is not finite).
+    fallback: the actor's mean action (``config.fallback == "actor_mean"``; the hold action,
+    :func:`hold_action`, where the mean is not finite), or (``"best_q"``) the finite candidate
+    with the highest finite score, that fallback action scored among them in the same call
+    (the hold action where no score is finite).
     """
     reference = finite_nominal(a_nom)
     key_actor, key_noise = jax.random.split(key)
@@ -250,16 +266,24 @@ def min_deviation_action(
     if config.n_perturbations:
         noise = jax.random.normal(key_noise, (config.n_perturbations,) + a_nom.shape, a_nom.dtype)
         parts.append(jnp.clip(reference + config.perturbation_std * noise, -1.0, 1.0))
+    fallback, _ = _actor_fallback(critic, obs, a_nom, config)
+    best_q = config.fallback == "best_q"
+    if best_q:  # the actor mean joins the scored batch (last row): one critic call still
+        parts.append(fallback[None])
     candidates = pass_through(jnp.concatenate(parts, axis=0).astype(a_nom.dtype), reference, config.passthrough)
     obs_k = jnp.broadcast_to(obs, (candidates.shape[0],) + obs.shape)
     q = critic.q(obs_k, candidates).reshape(candidates.shape[0])  # one batched call
     # Fail closed: a non-finite score (NaN compares false, but +inf would pass) or a
     # non-finite candidate never qualifies.
-    qualifies = (q > config.epsilon) & jnp.isfinite(q) & _all_finite(candidates)
+    usable = jnp.isfinite(q) & _all_finite(candidates)
+    sampled = usable.at[-1].set(False) if best_q else usable  # the mean row: fallback only
+    qualifies = (q > config.epsilon) & sampled
     deviation = jnp.where(qualifies, jnp.sum((candidates - reference) ** 2, axis=-1), jnp.inf)
     best = jnp.argmin(deviation)
     found = jnp.any(qualifies)
-    fallback, _ = _actor_fallback(critic, obs, a_nom, config)
+    if best_q:
+        highest = jnp.argmax(jnp.where(usable, q, -jnp.inf))
+        fallback = jnp.where(jnp.any(usable), candidates[highest], hold_action(a_nom, config))
     return jnp.where(found, candidates[best], fallback), found
 
 

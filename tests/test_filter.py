@@ -144,6 +144,48 @@ def test_falls_back_to_actor_mean_when_no_candidate_qualifies():
     np.testing.assert_allclose(out.action, fixed_mean(obs))
 
 
+def test_best_q_fallback_is_the_highest_scored_candidate_when_none_qualifies(random_unsafe_batch):
+    """fallback="best_q": with only (known) actor candidates, where none qualifies the executed
+    action is the brute-force argmax of Q over them and the actor mean; where one qualifies,
+    the choice is exactly the paper's (the same closest qualifying candidate)."""
+    obs, a_nom, keys = random_unsafe_batch
+    paper = dataclasses.replace(CONFIG, n_perturbations=0, n_actor_samples=GRID.shape[0])
+    best_q = dataclasses.replace(paper, fallback="best_q")
+    run = jax.vmap(lambda o, a, k, c: F.filter_action(BALL, o, a, k, c), in_axes=(0, 0, 0, None))
+    out_paper = jax.jit(lambda o, a, k: run(o, a, k, paper))(obs, a_nom, keys)
+    out = jax.jit(lambda o, a, k: run(o, a, k, best_q))(obs, a_nom, keys)
+    np.testing.assert_array_equal(out.fallback, out_paper.fallback)  # same "nothing qualified"
+    assert 0 < int(out.fallback.sum()) < out.fallback.shape[0]
+    found = ~np.asarray(out.fallback)
+    np.testing.assert_array_equal(np.asarray(out.action)[found], np.asarray(out_paper.action)[found])
+    for o, got in zip(np.asarray(obs)[~found], np.asarray(out.action)[~found]):
+        pool = np.concatenate([np.asarray(GRID), np.asarray(fixed_mean(jnp.asarray(o)))[None]])
+        q = np.asarray(ball_q(jnp.asarray(o), jnp.asarray(pool)))
+        np.testing.assert_allclose(got, pool[np.argmax(q)], atol=1e-6)
+        assert float(ball_q(jnp.asarray(o), jnp.asarray(got))) >= float(ball_q(jnp.asarray(o), fixed_mean(jnp.asarray(o)))) - 1e-6
+    # The paper's fallback ran the actor mean there, scored lower or equal.
+    q_best = ball_q(obs, out.action)[~found]
+    q_mean = ball_q(obs, out_paper.action)[~found]
+    assert bool(jnp.all(q_best >= q_mean - 1e-6)) and bool(jnp.any(q_best > q_mean + 1e-3))
+
+
+def test_best_q_fallback_never_picks_a_non_finite_score_and_holds_when_all_are():
+    obs = make_obs([0.0, 0.0, 0.0], 0.1)
+    config = F.FilterConfig(epsilon=EPS, n_actor_samples=8, n_perturbations=8, fallback="best_q")
+    # Scores: +inf on the first grid point (never usable), -|a|^2 - 1 elsewhere (none qualifies).
+    inf_first = F.FunctionCritic(
+        lambda o, a: jnp.where(jnp.all(a == GRID[0], -1), jnp.inf, -1.0 - jnp.sum(a**2, -1)),
+        fixed_mean,
+        grid_samples,
+    )
+    out = filter_jit(inf_first, obs, jnp.zeros(A), jax.random.PRNGKey(0), config)
+    assert bool(out.fallback) and bool(jnp.all(jnp.isfinite(out.action)))
+    assert not bool(jnp.all(out.action == GRID[0]))
+    nan_everywhere = F.FunctionCritic(lambda o, a: jnp.full(a.shape[:-1], jnp.nan), fixed_mean, grid_samples)
+    out = filter_jit(nan_everywhere, obs, jnp.array([0.3, 0.3, 0.3]), jax.random.PRNGKey(0), config)
+    np.testing.assert_array_equal(out.action, jnp.zeros(A))  # the hold action
+
+
 def test_direct_switching_executes_actor_mean_when_unsafe():
     obs = make_obs([0.0, 0.0, 0.0], 0.1)
     a_nom = jnp.array([0.8, 0.8, 0.8])  # outside the ball: unsafe
@@ -235,6 +277,8 @@ def test_config_and_preset_errors():
         F.FilterConfig(epsilon=0.0)
     with pytest.raises(ValueError, match="accepted: \\['sampling', 'direct'\\]"):
         F.FilterConfig(selection="greedy")
+    with pytest.raises(ValueError, match="unknown fallback 'argmax'; accepted: \\['actor_mean', 'best_q'\\]"):
+        F.FilterConfig(fallback="argmax")
     with pytest.raises(ValueError, match="tasks with presets"):
         F.preset("no_such_task")
     assert F.preset("safe_grab", selection="direct").selection == "direct"

@@ -103,6 +103,35 @@ def test_shipped_stack_blocks_filter_grasps_the_target_where_the_nominal_grasps_
     assert sum(g is True for g in filtered) >= 3 and False not in filtered, filtered
 
 
+def test_shipped_stack_blocks_4_filter_reaches_the_target_with_its_preset_fallback():
+    """Stack Blocks-4 on 4 fixed scenes, first 70 steps: with its preset (fallback best_q) the
+    shipped General filter's first grasp is the named block in at least 3; with the paper's
+    actor-mean fallback the same critic and actor grasp nothing by then (the actor barely moves)."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    from mjx_hj.eval import FilteredPolicy, rollout, scene_keys
+
+    env = make("stack_blocks_4")
+    keys = scene_keys(n=4)
+    preset = safety.preset("stack_blocks_4")
+    assert preset.fallback == "best_q"
+    shipped = safety.load(str(CHECKPOINTS / "stack_blocks_4" / "general"))
+
+    def first_grasps(config):
+        traj = rollout(env, FilteredPolicy(env, safety.from_trained(shipped, config)), keys, steps=70)
+        info = jax.device_get(traj.info)
+        grasped, correct = info["new_grasp"] > 0, info["new_grasp_correct"] > 0
+        return [bool(correct[e][np.argmax(grasped[e])]) if grasped[e].any() else None for e in range(len(keys))]
+
+    with_preset = first_grasps(preset)
+    assert sum(g is True for g in with_preset) >= 3 and False not in with_preset, with_preset
+    paper = first_grasps(dataclasses.replace(preset, fallback="actor_mean"))
+    assert paper.count(None) >= 3, paper
+
+
 def test_every_shipped_filter_records_its_params_hash():
     """scripts/hash_shipped_filters.py --check: each spec.json's hash matches the stored params
     (what the script wrote; it never rewrites the params files)."""
