@@ -150,7 +150,7 @@ class FilterConfig:
 # actor mean except on Stack Blocks-4, whose shipped actor barely moves (0.3 mm a step) while
 # its critic ranks the candidates well: best_q lifts its General filter from SR 0.00 / OC 0.06
 # to SR 0.86 / OC 1.00 on the 50 fixed scenes, where on the other tasks it changes little or
-# costs (Stack Blocks-3 General SR 0.94 -> 0.86; RESULTS.md, "The fallback").
+# costs (Stack Blocks-3 General SR 0.94 -> 0.90; RESULTS.md, "The fallback").
 PRESETS: dict[str, FilterConfig] = {
     "safe_grab": FilterConfig(epsilon=0.002, n_actor_samples=0, perturbation_std=0.2),
     "safe_wipe": FilterConfig(epsilon=0.002, n_actor_samples=0, perturbation_std=0.2),

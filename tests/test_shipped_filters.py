@@ -20,6 +20,17 @@ SHIPPED = sorted((p.parent.name, p.name) for p in CHECKPOINTS.glob("*/*") if (p 
 BUDGET_MB = 25  # issue 5: all shipped checkpoints together
 
 
+def first_grasps(traj) -> list:
+    """Per episode of a Stack Blocks rollout: whether its first grasp was the named block (None:
+    no grasp)."""
+    import jax
+    import numpy as np
+
+    info = jax.device_get(traj.info)
+    grasped, correct = info["new_grasp"] > 0, info["new_grasp_correct"] > 0
+    return [bool(correct[e][np.argmax(grasped[e])]) if grasped[e].any() else None for e in range(grasped.shape[0])]
+
+
 def test_the_safe_grab_general_filter_ships_and_all_fit_the_budget():
     assert ("safe_grab", "general") in SHIPPED
     total = sum(f.stat().st_size for f in CHECKPOINTS.rglob("*") if f.is_file())
@@ -83,19 +94,11 @@ def test_demo_refuses_a_missing_checkpoint(tmp_path, capsys):
 def test_shipped_stack_blocks_filter_grasps_the_target_where_the_nominal_grasps_the_wrong_block():
     """Stack Blocks-3 on 4 fixed scenes, first 100 steps: the nominal reaches for the nearest
     block, which reset makes a wrong one; the shipped General filter steers it to the target."""
-    import jax
-    import numpy as np
-
     from mjx_hj.eval import FilteredPolicy, NominalPolicy, rollout, scene_keys
 
     env = make("stack_blocks_3")
     keys = scene_keys(n=4)
     policy = FilteredPolicy(env, safety.from_trained(safety.load(str(CHECKPOINTS / "stack_blocks_3" / "general"))))
-
-    def first_grasps(traj):
-        info = jax.device_get(traj.info)
-        grasped, correct = info["new_grasp"] > 0, info["new_grasp_correct"] > 0
-        return [bool(correct[e][np.argmax(grasped[e])]) if grasped[e].any() else None for e in range(len(keys))]
 
     nominal = first_grasps(rollout(env, NominalPolicy(env), keys, steps=100))
     filtered = first_grasps(rollout(env, policy, keys, steps=100))
@@ -109,9 +112,6 @@ def test_shipped_stack_blocks_4_filter_reaches_the_target_with_its_preset_fallba
     actor-mean fallback the same critic and actor grasp nothing by then (the actor barely moves)."""
     import dataclasses
 
-    import jax
-    import numpy as np
-
     from mjx_hj.eval import FilteredPolicy, rollout, scene_keys
 
     env = make("stack_blocks_4")
@@ -120,15 +120,12 @@ def test_shipped_stack_blocks_4_filter_reaches_the_target_with_its_preset_fallba
     assert preset.fallback == "best_q"
     shipped = safety.load(str(CHECKPOINTS / "stack_blocks_4" / "general"))
 
-    def first_grasps(config):
-        traj = rollout(env, FilteredPolicy(env, safety.from_trained(shipped, config)), keys, steps=70)
-        info = jax.device_get(traj.info)
-        grasped, correct = info["new_grasp"] > 0, info["new_grasp_correct"] > 0
-        return [bool(correct[e][np.argmax(grasped[e])]) if grasped[e].any() else None for e in range(len(keys))]
+    def filtered(config):
+        return first_grasps(rollout(env, FilteredPolicy(env, safety.from_trained(shipped, config)), keys, steps=70))
 
-    with_preset = first_grasps(preset)
+    with_preset = filtered(preset)
     assert sum(g is True for g in with_preset) >= 3 and False not in with_preset, with_preset
-    paper = first_grasps(dataclasses.replace(preset, fallback="actor_mean"))
+    paper = filtered(dataclasses.replace(preset, fallback="actor_mean"))
     assert paper.count(None) >= 3, paper
 
 
