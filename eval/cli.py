@@ -32,6 +32,20 @@ from mjx_hj.outputs import check_output_file
 from mjx_hj.trained import OBS_MODES
 
 
+def detour_angles(text: str | None) -> tuple[float, ...] | None:
+    """``--detour``: comma-separated angles in degrees, ``none`` (no detours), or unset (``None``)."""
+    if text is None:
+        return None
+    if text.strip().lower() == "none":
+        return ()
+    try:
+        return tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise ValueError(
+            f"--detour takes comma-separated angles in degrees (e.g. 30,-30,60,-60) or 'none', got {text!r}"
+        ) from None
+
+
 def request_from_args(args: argparse.Namespace) -> protocols.EvalRequest:
     """The parsed ``eval`` options as a validated :class:`~mjx_hj.eval.protocols.EvalRequest`."""
     return protocols.EvalRequest(
@@ -51,6 +65,7 @@ def request_from_args(args: argparse.Namespace) -> protocols.EvalRequest:
             n_actor_samples=args.n_actor,
             n_perturbations=args.n_perturb,
             fallback=args.fallback,
+            detour_angles=detour_angles(args.detour),
         ),
         batch_size=args.batch_size,
         videos=args.videos,
@@ -141,6 +156,13 @@ def register(commands: Any, bench: Any) -> None:
         default=None,
         help="sampling with no qualifying candidate: actor_mean (the paper's, the presets') or "
         "best_q (the highest-scored candidate, the actor mean among them)",
+    )
+    p.add_argument(
+        "--detour",
+        default=None,
+        metavar="DEG,DEG,...",
+        help="sampling: also score a_nom with its horizontal motion turned by these angles in "
+        "degrees (e.g. 30,-30,60,-60,90,-90; 'none' for no detours); overrides the preset's",
     )
     p.add_argument("--batch-size", dest="batch_size", type=int, default=None, help="scenes per jitted batch (>= 1)")
     p.add_argument("--videos", type=int, default=0, help="MP4s of the N worst episodes per row")

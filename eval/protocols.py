@@ -85,6 +85,7 @@ class FilterOverrides:
     n_actor_samples: int | None = None
     n_perturbations: int | None = None
     fallback: str | None = None  # FilterConfig validates it (safety_filter.FALLBACKS)
+    detour_angles: tuple[float, ...] | None = None  # degrees; () = none (FilterConfig validates)
 
     def __post_init__(self) -> None:
         for option, value in (("--epsilon", self.epsilon), ("--sigma", self.perturbation_std)):
@@ -93,6 +94,8 @@ class FilterOverrides:
         for option, value in (("--n-actor", self.n_actor_samples), ("--n-perturb", self.n_perturbations)):
             if value is not None:
                 validation.integer(option, value, 0)
+        for angle in self.detour_angles or ():
+            validation.in_range("--detour", angle, -180.0, 180.0)
 
 
 def filter_config(task: str, selection: str, overrides: FilterOverrides = FilterOverrides()) -> safety.FilterConfig:

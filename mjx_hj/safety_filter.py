@@ -117,6 +117,13 @@ class FilterConfig:
     respect_may_act: bool = True  # gate on info["filter_may_act"]
     passthrough: tuple[int, ...] = ()  # action entries always taken from a_nom (e.g. the gripper)
     fallback: Fallback = "actor_mean"  # sampling, no candidate qualifies: see FALLBACKS
+    # Detour candidates (beyond the paper): a_nom with its motion in the plane of action
+    # entries ``detour_dims`` rotated by each angle (degrees), the other entries a_nom's. They
+    # join the sampled candidates under the same minimum-deviation rule, so the filter can
+    # slide along an obstacle a nominal pushes straight at (a head-on push leaves no Gaussian
+    # perturbation within sigma safe: the deadlock of RESULTS.md "Safe Grab"). () = none.
+    detour_angles: tuple[float, ...] = ()
+    detour_dims: tuple[int, int] = (0, 1)  # the Panda tasks' horizontal translation (x, y)
 
     def __post_init__(self) -> None:
         validation.finite("epsilon", self.epsilon)
@@ -130,16 +137,24 @@ class FilterConfig:
             raise ValueError(f"unknown fallback {self.fallback!r}; accepted: {list(FALLBACKS)}")
         validation.integer("n_actor_samples", self.n_actor_samples, 0)
         validation.integer("n_perturbations", self.n_perturbations, 0)
-        if self.selection == "sampling" and self.n_actor_samples + self.n_perturbations == 0:
-            raise ValueError("sampling selection needs n_actor_samples + n_perturbations > 0")
+        if self.selection == "sampling" and self.n_actor_samples + self.n_perturbations + len(self.detour_angles) == 0:
+            raise ValueError("sampling selection needs n_actor_samples + n_perturbations (+ detour angles) > 0")
         if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in self.passthrough):
             raise TypeError(f"passthrough must hold action indices (ints >= 0), got {self.passthrough!r}")
         object.__setattr__(self, "passthrough", tuple(self.passthrough))
         validation.in_range("perturbation_std", self.perturbation_std, 0.0)
+        angles = tuple(validation.in_range("detour angle (degrees)", a, -180.0, 180.0) for a in self.detour_angles)
+        object.__setattr__(self, "detour_angles", angles)
+        dims = tuple(self.detour_dims)
+        if len(dims) != 2 or len(set(dims)) != 2 or not all(
+            isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in dims
+        ):
+            raise ValueError(f"detour_dims must be two distinct action indices (ints >= 0), got {self.detour_dims!r}")
+        object.__setattr__(self, "detour_dims", dims)
 
     @property
     def n_candidates(self) -> int:
-        return self.n_actor_samples + self.n_perturbations
+        return self.n_actor_samples + self.n_perturbations + len(self.detour_angles)
 
 
 # Per-task presets. Candidate counts follow the paper (Appendix, action sampling): 100 actor
@@ -200,6 +215,20 @@ def pass_through(action: jax.Array, a_nom: jax.Array, dims: Sequence[int]) -> ja
     return action.at[..., idx].set(jnp.broadcast_to(a_nom, action.shape)[..., idx].astype(action.dtype))
 
 
+def detour_candidates(a_nom: jax.Array, angles: Sequence[float], dims: tuple[int, int]) -> jax.Array:
+    """``[len(angles), A]``: ``a_nom`` with entries ``dims`` (a plane of motion) rotated by each
+    angle in degrees (counter-clockwise from ``dims[0]`` towards ``dims[1]``), clipped to
+    ``[-1, 1]``; the other entries are ``a_nom``'s. Same speed, new heading: the candidates a
+    filter needs to slide along an obstacle that the nominal pushes straight at."""
+    theta = jnp.deg2rad(jnp.asarray(tuple(angles), a_nom.dtype))
+    i, j = dims
+    u, v = a_nom[..., i], a_nom[..., j]
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    rotated = jnp.broadcast_to(a_nom, (len(angles),) + a_nom.shape)
+    rotated = rotated.at[:, i].set(cos * u - sin * v).at[:, j].set(sin * u + cos * v)
+    return jnp.clip(rotated, -1.0, 1.0)
+
+
 def _may_act(may_act: jax.Array | float, config: FilterConfig) -> jax.Array:
     if not config.respect_may_act:
         return jnp.asarray(True)
@@ -248,8 +277,9 @@ def min_deviation_action(
 ) -> tuple[jax.Array, jax.Array]:
     """Minimum-deviation selection: ``argmin ||a - a_nom||^2 s.t. Q(z, a) > epsilon``.
 
-    Candidates are ``config.n_actor_samples`` actor samples and ``config.n_perturbations``
-    draws of ``clip(a_nom + sigma * N(0, I), -1, 1)``; they are scored in one batched critic
+    Candidates are ``config.n_actor_samples`` actor samples, ``config.n_perturbations``
+    draws of ``clip(a_nom + sigma * N(0, I), -1, 1)`` and the detours of
+    ``config.detour_angles`` (:func:`detour_candidates`); they are scored in one batched critic
     call. Candidates with a non-finite score or non-finite entries never qualify. Returns
     ``(action, found)``: the closest qualifying candidate, or with ``found = False`` the
     fallback: the actor's mean action (``config.fallback == "actor_mean"``; the hold action,
@@ -266,6 +296,8 @@ def min_deviation_action(
     if config.n_perturbations:
         noise = jax.random.normal(key_noise, (config.n_perturbations,) + a_nom.shape, a_nom.dtype)
         parts.append(jnp.clip(reference + config.perturbation_std * noise, -1.0, 1.0))
+    if config.detour_angles:
+        parts.append(detour_candidates(reference, config.detour_angles, config.detour_dims))
     fallback, _ = _actor_fallback(critic, obs, a_nom, config)
     best_q = config.fallback == "best_q"
     if best_q:  # the actor mean joins the scored batch (last row): one critic call still
@@ -503,6 +535,7 @@ __all__ = [
     "SafetyFilter",
     "TrainedFilter",  # noqa: F822 (lazy re-export, see __getattr__)
     "compose_single_filters",
+    "detour_candidates",
     "filter_action",
     "from_trained",
     "finite_nominal",

@@ -62,6 +62,8 @@ def test_out_in_a_directory_without_write_permission(tmp_path, capsys):
         (["--constraint", ""], "--constraint '' is empty"),
         (["--constraint", "   "], "--constraint '   ' is empty"),
         (["--videos", "-1"], "--videos=-1 is outside the accepted range [0, inf)"),
+        (["--detour", "30,left"], "--detour takes comma-separated angles in degrees"),
+        (["--detour", "30,270"], "--detour=270.0 is outside the accepted range [-180, 180]"),
     ],
 )
 def test_bad_eval_values_are_one_line_errors_and_leave_nothing(tmp_path, capsys, extra, message):

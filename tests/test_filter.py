@@ -354,3 +354,42 @@ def test_passthrough_entries_always_come_from_the_nominal(selection):
     assert float(free.action[2]) != pytest.approx(-0.7)
     with pytest.raises(TypeError):
         F.FilterConfig(passthrough=("grip",))
+
+
+def test_detour_candidates_turn_the_motion_plane_and_keep_the_rest():
+    a_nom = jnp.array([0.0, 0.8, 0.3])
+    got = np.asarray(F.detour_candidates(a_nom, (90.0, -90.0, 30.0), (0, 1)))
+    np.testing.assert_allclose(got[0], [-0.8, 0.0, 0.3], atol=1e-6)  # +90: +y turns to -x
+    np.testing.assert_allclose(got[1], [0.8, 0.0, 0.3], atol=1e-6)
+    np.testing.assert_allclose(got[2], [-0.8 * np.sin(np.pi / 6), 0.8 * np.cos(np.pi / 6), 0.3], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(got[:, :2], axis=-1), 0.8, atol=1e-6)  # same speed
+    corner = np.asarray(F.detour_candidates(jnp.array([1.0, 1.0, 0.0]), (45.0,), (0, 1)))
+    np.testing.assert_allclose(corner[0], [0.0, 1.0, 0.0], atol=1e-6)  # clipped to [-1, 1]
+
+
+def wall_q(obs, a):
+    """A wall ahead in +y: Q = 0.1 (1 - a_y) - 0.05, safe only while a_y < 0.5 (any a_x)."""
+    del obs
+    return 0.1 * (1.0 - a[..., 1]) - 0.05
+
+
+def test_detours_slide_along_a_wall_the_nominal_pushes_straight_at():
+    """Head-on push at a wall: no Gaussian perturbation within sigma of a_nom is safe, so the
+    paper's rule falls back (the deadlock); with detour angles the filter turns the motion by
+    the smallest listed angle that is safe, at the nominal's speed."""
+    wall = F.FunctionCritic(wall_q, lambda o: jnp.zeros(o.shape[:-1] + (A,)), grid_samples)
+    obs, a_nom = make_obs([0.0, 0.0, 0.0], 0.1), jnp.array([0.0, 1.0, 0.0])
+    paper = F.FilterConfig(epsilon=1e-3, n_actor_samples=0, n_perturbations=100, perturbation_std=0.05)
+    out = filter_jit(wall, obs, a_nom, jax.random.PRNGKey(0), paper)
+    assert bool(out.intervened) and bool(out.fallback)
+    np.testing.assert_allclose(out.action, jnp.zeros(A))  # the actor mean here: no motion
+    detours = dataclasses.replace(paper, detour_angles=(30.0, -30.0, 60.0, -60.0, 90.0, -90.0))
+    out = filter_jit(wall, obs, a_nom, jax.random.PRNGKey(0), detours)
+    assert bool(out.intervened) and not bool(out.fallback)
+    assert float(wall_q(obs, out.action)) > 1e-3
+    # 30 degrees leaves a_y = 0.87 (unsafe); 60 degrees a_y = 0.5 (Q = 0, not > eps); 90 is the first.
+    np.testing.assert_allclose(np.abs(np.asarray(out.action)), [1.0, 0.0, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="detour angle"):
+        F.FilterConfig(detour_angles=(270.0,))
+    with pytest.raises(ValueError, match="detour_dims must be two distinct"):
+        F.FilterConfig(detour_dims=(1, 1))
