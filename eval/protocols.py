@@ -95,7 +95,7 @@ class FilterOverrides:
             if value is not None:
                 validation.integer(option, value, 0)
         for angle in self.detour_angles or ():
-            validation.in_range("--detour", angle, -180.0, 180.0)
+            validation.in_range("--detour", angle, *safety.DETOUR_ANGLE_RANGE)
 
 
 def filter_config(task: str, selection: str, overrides: FilterOverrides = FilterOverrides()) -> safety.FilterConfig:

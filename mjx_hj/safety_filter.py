@@ -63,6 +63,7 @@ FALLBACKS: tuple[str, ...] = ("actor_mean", "best_q")
 # The filter kinds: one General critic for every constraint, or Single critics (one per atomic
 # constraint) composed at run time. The one home of the tuple (specs, configs and CLIs import it).
 FILTER_KINDS: tuple[str, ...] = ("general", "single")
+DETOUR_ANGLE_RANGE: tuple[float, float] = (-180.0, 180.0)  # degrees, FilterConfig.detour_angles
 NO_FILTER = -1  # ``acting_filter`` when a_nom was executed
 
 
@@ -143,7 +144,7 @@ class FilterConfig:
             raise TypeError(f"passthrough must hold action indices (ints >= 0), got {self.passthrough!r}")
         object.__setattr__(self, "passthrough", tuple(self.passthrough))
         validation.in_range("perturbation_std", self.perturbation_std, 0.0)
-        angles = tuple(validation.in_range("detour angle (degrees)", a, -180.0, 180.0) for a in self.detour_angles)
+        angles = tuple(validation.in_range("detour angle (degrees)", a, *DETOUR_ANGLE_RANGE) for a in self.detour_angles)
         object.__setattr__(self, "detour_angles", angles)
         dims = tuple(self.detour_dims)
         if len(dims) != 2 or len(set(dims)) != 2 or not all(
@@ -534,6 +535,7 @@ __all__ = [
     "SafetyCritic",
     "SafetyFilter",
     "TrainedFilter",  # noqa: F822 (lazy re-export, see __getattr__)
+    "DETOUR_ANGLE_RANGE",
     "compose_single_filters",
     "detour_candidates",
     "filter_action",
