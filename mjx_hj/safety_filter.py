@@ -102,6 +102,11 @@ class FunctionCritic:
         return self.sample_fn(obs, key, n)
 
 
+def _action_indices(dims: Sequence[Any]) -> bool:
+    """Whether every entry of ``dims`` is an action index: an ``int`` (not a bool) >= 0."""
+    return all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in dims)
+
+
 @dataclasses.dataclass(frozen=True)
 class FilterConfig:
     """Static settings of the runtime filter.
@@ -138,18 +143,16 @@ class FilterConfig:
             raise ValueError(f"unknown fallback {self.fallback!r}; accepted: {list(FALLBACKS)}")
         validation.integer("n_actor_samples", self.n_actor_samples, 0)
         validation.integer("n_perturbations", self.n_perturbations, 0)
-        if self.selection == "sampling" and self.n_actor_samples + self.n_perturbations + len(self.detour_angles) == 0:
+        if self.selection == "sampling" and self.n_candidates == 0:
             raise ValueError("sampling selection needs n_actor_samples + n_perturbations (+ detour angles) > 0")
-        if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in self.passthrough):
+        if not _action_indices(self.passthrough):
             raise TypeError(f"passthrough must hold action indices (ints >= 0), got {self.passthrough!r}")
         object.__setattr__(self, "passthrough", tuple(self.passthrough))
         validation.in_range("perturbation_std", self.perturbation_std, 0.0)
         angles = tuple(validation.in_range("detour angle (degrees)", a, *DETOUR_ANGLE_RANGE) for a in self.detour_angles)
         object.__setattr__(self, "detour_angles", angles)
         dims = tuple(self.detour_dims)
-        if len(dims) != 2 or len(set(dims)) != 2 or not all(
-            isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in dims
-        ):
+        if len(dims) != 2 or len(set(dims)) != 2 or not _action_indices(dims):
             raise ValueError(f"detour_dims must be two distinct action indices (ints >= 0), got {self.detour_dims!r}")
         object.__setattr__(self, "detour_dims", dims)
 
