@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from mjx_hj import safety_filter as safety
-from mjx_hj import validation
+from mjx_hj import shipped, validation
 from mjx_hj.envs import make
 from mjx_hj.envs.base import Env
 from mjx_hj.eval import protocols
@@ -31,9 +31,8 @@ from mjx_hj.eval.vl_rollout import VLFilteredPolicy
 from mjx_hj.outputs import check_output_dir
 
 TASK = "safe_grab"
-REPO_ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = REPO_ROOT / "checkpoints" / TASK / "general"
-SHIPPED_VL = REPO_ROOT / "checkpoints" / TASK / "vl_general"  # the shipped VL General filter
+SHIPPED = shipped.filter_path(TASK)
+SHIPPED_VL = shipped.filter_path(TASK, obs_mode="vl")  # the shipped VL General filter
 DEMO_OBS = ("gt", "vl")
 DEMO_FILES = protocols.RUN_FILES + ("demo_scene*.mp4",)  # what a demo run writes (and replaces)
 

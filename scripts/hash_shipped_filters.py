@@ -22,16 +22,8 @@ import json
 import sys
 from pathlib import Path
 
-from mjx_hj import trained
-from mjx_hj.safety_filter import FILTER_KINDS
+from mjx_hj import shipped, trained
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-
-
-def shipped_filters(root: Path) -> list[Path]:
-    """The filter directories ``root/<task>/<kind>`` and ``root/<task>/vl_<kind>`` (kind in
-    ``FILTER_KINDS``) with a spec.json."""
-    return sorted(p.parent for p in root.glob("*/*/spec.json") if p.parent.name.removeprefix("vl_") in FILTER_KINDS)
 
 
 def stored_hash(path: Path) -> str:
@@ -71,11 +63,11 @@ def record_hash(path: Path, *, rehash: bool = False, check: bool = False) -> str
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoints", type=Path, default=CHECKPOINTS, help="root of <task>/<kind>/ filters")
+    parser.add_argument("--checkpoints", type=Path, default=shipped.ROOT, help="root of <task>/<kind>/ filters")
     parser.add_argument("--check", action="store_true", help="write nothing; exit 1 if a hash is missing")
     parser.add_argument("--rehash", action="store_true", help="overwrite a recorded hash that differs")
     args = parser.parse_args(argv)
-    paths = shipped_filters(args.checkpoints)
+    paths = shipped.filters(args.checkpoints)
     if not paths:
         print(f"no filters under {args.checkpoints}", file=sys.stderr)
         return 2

@@ -11,12 +11,12 @@ from pathlib import Path
 import pytest
 
 from mjx_hj import safety_filter as safety
-from mjx_hj import trained
+from mjx_hj import shipped, trained
 from mjx_hj.envs import make
 from mjx_hj.train.config import TrainConfig
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-SHIPPED = sorted((p.parent.name, p.name) for p in CHECKPOINTS.glob("*/*") if (p / "spec.json").exists())
+CHECKPOINTS = shipped.ROOT
+SHIPPED = [(p.parent.name, p.name) for p in shipped.filters()]
 BUDGET_MB = 25  # issue 5: all shipped checkpoints together
 
 

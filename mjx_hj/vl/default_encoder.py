@@ -75,8 +75,9 @@ CONFIG_FILE = "config.json"
 
 def shipped_dir() -> str:
     """``checkpoints/encoder`` of the repository (the shipped weights)."""
-    return os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-                        "checkpoints", "encoder")
+    from mjx_hj import shipped
+
+    return str(shipped.encoder_dir())
 
 
 # ---- the frozen text tower ------------------------------------------------------------------

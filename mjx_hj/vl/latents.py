@@ -15,14 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from mjx_hj import outputs, validation
+from mjx_hj import outputs, shipped, validation
 from mjx_hj.outputs import file_sha256
 
 FORMAT = "mjx-hj latents v1"
 METADATA = "latents.json"
 LATENT_POOLINGS = ("mean", "tokens")  # "tokens": the whole sequence, for attention pooling
 RECOVERIES = ("shipped", "none")  # "shipped": checkpoints/<task>/general gives the recoveries
-SHIPPED_ROOT = Path(__file__).resolve().parents[2] / "checkpoints"
 SHARD_FILES = "files.json"  # inside a shard: sha256 of each array file (the shard's own record)
 TMP_SUFFIX = ".tmp"
 # The Panda's joint speed limits (rad/s, Franka's datasheet: joints 1-4 2.175, 5-7 2.61): the
@@ -139,11 +138,6 @@ class LatentBuildConfig:
 
 # ---- pieces ------------------------------------------------------------------------------------
 
-def shipped_filter_path(task: str) -> Path:
-    """Where the shipped General GT filter of ``task`` lives (it may not exist)."""
-    return SHIPPED_ROOT / task / "general"
-
-
 def normalised_robot_state(env: Any, obs: np.ndarray) -> np.ndarray:
     """The encoder's robot state: the 23-D prefix of the GT observation of a Panda task
     (``[q(7), qdot(7), tcp_pos(3), tcp_quat(4), fingers(2)]``, envs/manipulation.py) mapped to
@@ -223,7 +217,7 @@ class Behaviour:
         safety = None if trained is None else from_trained(trained)
         if trained is None:
             self.mixture = "nominal-only"
-            path = shipped_filter_path(config.task)
+            path = shipped.filter_path(config.task)
             self.mixture_note = ("noisy nominal only: " + ("--recovery none" if config.recovery == "none"
                                  else f"no shipped filter at {path}"))
         elif self.vl:
@@ -350,7 +344,7 @@ def _behaviour_filter(config: LatentBuildConfig) -> tuple[Any, Path | None, str 
         path = Path(config.behaviour_filter)
         trained = load(path, task=config.task, obs_mode="vl", kind="general")
         return trained, path, trained.spec.params_sha256
-    path = shipped_filter_path(config.task)
+    path = shipped.filter_path(config.task)
     if config.recovery == "shipped" and (path / "spec.json").is_file():
         trained = load(path, task=config.task, obs_mode="gt", kind="general")
         return trained, path, trained.spec.params_sha256
