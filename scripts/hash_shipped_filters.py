@@ -25,7 +25,6 @@ from pathlib import Path
 from mjx_hj import shipped, trained
 
 
-
 def stored_hash(path: Path) -> str:
     """``params_sha256`` of the params in ``path`` as stored; raises if they are not all finite."""
     spec = trained.read_spec(path)

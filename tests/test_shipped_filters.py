@@ -42,7 +42,8 @@ def test_shipped_filter_loads_and_matches_the_task(task, kind):
     # (The shipped filters were saved on a GPU: loading them here is also the regression test
     # for restoring onto this process's device, mjx_hj.trained.load.)
     path = CHECKPOINTS / task / kind
-    obs_mode, kind = ("vl", kind.removeprefix("vl_")) if kind.startswith("vl_") else ("gt", kind)
+    vl = kind.startswith(shipped.VL_PREFIX)
+    obs_mode, kind = ("vl", kind.removeprefix(shipped.VL_PREFIX)) if vl else ("gt", kind)
     with warnings.catch_warnings():  # the params match the hash recorded in spec.json
         warnings.simplefilter("error", trained.UnverifiedFilterWarning)
         loaded = safety.load(str(path))
