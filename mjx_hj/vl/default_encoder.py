@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from mjx_hj import shipped
 from mjx_hj.errors import UserError
 from mjx_hj.outputs import file_sha256
 from mjx_hj.vl.encoders import Encoder, TokenLatents, offline_transformers
@@ -75,8 +76,6 @@ CONFIG_FILE = "config.json"
 
 def shipped_dir() -> str:
     """``checkpoints/encoder`` of the repository (the shipped weights)."""
-    from mjx_hj import shipped
-
     return str(shipped.encoder_dir())
 
 
