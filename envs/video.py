@@ -13,6 +13,7 @@ or, for one rollout, ``rollout_to_mp4(env, states, "rollout.mp4", captions=text)
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -23,6 +24,11 @@ from PIL import Image, ImageDraw, ImageFont
 
 from mjx_hj.envs import render as render_lib
 
+# libx264 settings of every video. "veryfast" encodes 256 x 256 frames in half the time of the
+# default "medium" for 2% more bytes; one thread makes the bytes independent of the host's core
+# count, and view workers encoding side by side (a dataset build) keep each core busy anyway.
+X264_PRESET = "veryfast"
+X264_THREADS = 1
 FILTER_ACTIVE = "FILTER ACTIVE"
 _RED = (230, 30, 30)
 _WHITE = (255, 255, 255)
@@ -67,6 +73,7 @@ def write_mp4(
     writer = imageio.get_writer(
         path, format="FFMPEG", mode="I", fps=fps, codec="libx264", pixelformat="yuv420p",
         quality=quality, macro_block_size=1, ffmpeg_log_level="error",
+        ffmpeg_params=["-preset", X264_PRESET, "-threads", str(X264_THREADS)],
     )
     try:
         for frame in frames:
@@ -74,6 +81,35 @@ def write_mp4(
     finally:
         writer.close()
     return path
+
+
+def write_camera_videos(
+    frames: np.ndarray,
+    paths: Sequence[str | os.PathLike],
+    fps: float,
+    diagnostic_paths: Sequence[str | os.PathLike] | None = None,
+    captions: Captions | None = None,
+) -> dict[str, float]:
+    """Camera k's frames ``frames[:, k]`` (uint8 [T, V, H, W, 3]) to ``paths[k]``; with
+    ``captions`` (one per frame), also the captioned frames to ``diagnostic_paths[k]``. The one
+    writer of per-camera videos, in a process or in a view worker (``ViewPool.submit_videos``).
+    Returns the seconds spent drawing captions (``draw_s``) and encoding (``encode_s``)."""
+    frames = np.asarray(frames)
+    if frames.ndim != 5 or frames.shape[1] != len(paths):
+        raise ValueError(f"frames have shape {frames.shape}; expected [T, {len(paths)}, H, W, 3] "
+                         f"for {len(paths)} video paths")
+    if (captions is None) != (diagnostic_paths is None):
+        raise ValueError("captions and diagnostic_paths come together (both or neither)")
+    if diagnostic_paths is not None and len(diagnostic_paths) != len(paths):
+        raise ValueError(f"got {len(diagnostic_paths)} diagnostic paths for {len(paths)} cameras")
+    start = time.perf_counter()
+    captioned = overlay_text(frames, captions) if captions is not None else None  # text drawn once for all
+    drawn = time.perf_counter()
+    for k, path in enumerate(paths):
+        write_mp4(frames[:, k], path, fps=fps)
+        if captioned is not None:
+            write_mp4(captioned[:, k], diagnostic_paths[k], fps=fps)
+    return {"draw_s": drawn - start, "encode_s": time.perf_counter() - drawn}
 
 
 def default_font(height: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
@@ -128,12 +164,17 @@ def overlay_text(
 ) -> np.ndarray:
     """Frames with text drawn at their top-left over a dark band, one caption per frame.
 
-    ``lines_per_frame`` holds, per frame, a string (newlines split it) or a list of lines;
-    a single string is drawn on every frame. Where ``intervened[t]`` is true the frame gets a
-    red border and a red "FILTER ACTIVE" line at its bottom (the filter overrode the nominal).
+    ``frames`` is uint8 [T, H, W, 3], or [T, V, H, W, 3]: V views of each instant, which get
+    the same caption (drawn once, blended into every view). ``lines_per_frame`` holds, per
+    frame, a string (newlines split it) or a list of lines; a single string is drawn on every
+    frame. Where ``intervened[t]`` is true the frame gets a red border and a red "FILTER ACTIVE"
+    line at its bottom (the filter overrode the nominal).
     """
-    frames = _check_frames(frames)
-    count, height, width, _ = frames.shape
+    frames = np.asarray(frames)
+    views = frames.ndim == 5
+    stack = frames if views else _check_frames(frames)[:, None]
+    _check_frames(stack[:, 0])
+    count, _, height, width, _ = stack.shape
     lines = _per_frame(lines_per_frame, count)
     flags = np.zeros(count, bool) if intervened is None else np.asarray(intervened, bool)
     flags = flags.reshape(-1)
@@ -142,30 +183,49 @@ def overlay_text(
     font = ImageFont.load_default(size=font_size) if font_size else default_font(height)
     step = _line_height(font)
     border = max(2, height // 40)
-    out = np.empty_like(frames)
+    out = stack.copy()
     max_text_width = width - 2 * border - 6
     for t in range(count):
         lines[t] = _wrap(lines[t], font, max_text_width)
-        image = Image.fromarray(frames[t]).convert("RGBA")
-        band = Image.new("RGBA", image.size, (0, 0, 0, 0))
-        draw = ImageDraw.Draw(band)
-        if lines[t]:
-            text_width = max(draw.textlength(line, font=font) for line in lines[t])
-            draw.rectangle((0, 0, text_width + 2 * border + 4, len(lines[t]) * step + border + 2),
-                           fill=(0, 0, 0, 140))
-        if flags[t]:
-            draw.rectangle((0, height - step - border - 2,
-                            draw.textlength(FILTER_ACTIVE, font=font) + 2 * border + 4, height),
-                           fill=(0, 0, 0, 140))
-        image = Image.alpha_composite(image, band)
-        draw = ImageDraw.Draw(image)
-        for i, line in enumerate(lines[t]):
-            draw.text((border + 2, border + i * step), line, fill=_WHITE, font=font)
-        if flags[t]:
-            draw.rectangle((0, 0, width - 1, height - 1), outline=_RED, width=border)
-            draw.text((border + 2, height - step - border), FILTER_ACTIVE, fill=_RED, font=font)
-        out[t] = np.asarray(image.convert("RGB"))
-    return out
+        if not (lines[t] or flags[t]):
+            continue
+        # Only the rows the band and its text reach are drawn; a flagged frame's border takes all.
+        rows = height if flags[t] else min(height, (len(lines[t]) + 1) * step + border + 2)
+        layers = _caption_layers(lines[t], bool(flags[t]), font, step, border, rows, width, height)
+        reach = np.flatnonzero(np.any([alpha > 0 for alpha, _ in layers], axis=(0, 1)))
+        if not reach.size:
+            continue
+        cols = int(reach[-1]) + 1
+        region = out[t, :, :rows, :cols].astype(np.float32)
+        for alpha, colour in layers:
+            a = alpha[:, :cols, None]
+            region = region * (1.0 - a) + np.asarray(colour, np.float32) * a
+        out[t, :, :rows, :cols] = np.clip(np.rint(region), 0, 255).astype(np.uint8)
+    return out if views else out[:, 0]
+
+
+def _caption_layers(lines: list[str], flagged: bool, font: ImageFont.ImageFont | ImageFont.FreeTypeFont,
+                    step: int, border: int, rows: int, width: int, height: int) -> list[tuple[np.ndarray, tuple]]:
+    """One frame's caption as (coverage [rows, width] in 0..1, colour) layers, blended in order:
+    the translucent band, the white text, then (flagged) the red border and line."""
+    band, text = Image.new("L", (width, rows), 0), Image.new("L", (width, rows), 0)
+    draw_band, draw_text = ImageDraw.Draw(band), ImageDraw.Draw(text)
+    if lines:
+        text_width = max(draw_band.textlength(line, font=font) for line in lines)
+        draw_band.rectangle((0, 0, text_width + 2 * border + 4, len(lines) * step + border + 2), fill=140)
+    if flagged:
+        draw_band.rectangle((0, height - step - border - 2,
+                             draw_band.textlength(FILTER_ACTIVE, font=font) + 2 * border + 4, height), fill=140)
+    for i, line in enumerate(lines):
+        draw_text.text((border + 2, border + i * step), line, fill=255, font=font)
+    layers = [(np.asarray(band, np.float32) / 255.0, (0, 0, 0)), (np.asarray(text, np.float32) / 255.0, _WHITE)]
+    if flagged:
+        red = Image.new("L", (width, rows), 0)
+        draw_red = ImageDraw.Draw(red)
+        draw_red.rectangle((0, 0, width - 1, height - 1), outline=255, width=border)
+        draw_red.text((border + 2, height - step - border), FILTER_ACTIVE, fill=255, font=font)
+        layers.append((np.asarray(red, np.float32) / 255.0, _RED))
+    return layers
 
 
 def _pad_video(frames: np.ndarray, count: int, height: int) -> np.ndarray:

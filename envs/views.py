@@ -322,6 +322,20 @@ def _worker_main(fd: int) -> None:
                 return
             if message[0] == "stop":
                 return
+            if message[0] == "videos":
+                _, tag, fields, paths, fps, diagnostic_paths, captions = message
+                try:
+                    from mjx_hj.envs.video import write_camera_videos
+
+                    start = time.perf_counter()
+                    frames = renderer.render_fields(model, fields, cameras, height, width)
+                    seconds = {"render_s": time.perf_counter() - start,
+                               **write_camera_videos(frames, paths, fps, diagnostic_paths, captions)}
+                except Exception as err:  # noqa: BLE001
+                    conn.send(("error", _describe(err)))
+                    return
+                conn.send(("done", (tag, seconds)))
+                continue
             _, name, capacity, start, fields = message
             try:
                 if name not in buffers:
@@ -460,6 +474,11 @@ class ViewPool:
         self.start_s = 0.0  # seconds the workers took to start (import, GL context, first frame)
         self._local: render.StateRenderer | None = None
         self._workers = _Workers()
+        self._video_jobs: dict[int, Any] = {}  # worker index -> tag of the video job it runs
+        self._videos_done: list[Any] = []  # tags finished but not yet reported
+        # Video jobs' seconds: render_s, draw_s, encode_s summed over the workers' jobs, and
+        # wait_s, this process waiting for a free worker or for the last jobs.
+        self.video_seconds = dict.fromkeys(("render_s", "draw_s", "encode_s", "wait_s"), 0.0)
         self._finalizer = weakref.finalize(self, self._workers.close)
         render.require_renderer()  # fail in this process first, with what to install
         if self.workers == 0:
@@ -556,6 +575,9 @@ class ViewPool:
         worker fails."""
         if self.closed:
             raise ValueError("this ViewPool is closed")
+        if self._video_jobs:
+            raise RuntimeError(f"{len(self._video_jobs)} video job(s) are in flight in this pool; "
+                               "collect them (finished_videos(wait=True)) before render()")
         fields = render.host_state_fields(self.model, physics_states(states))
         if self._local is not None:
             return self._local.render_fields(self.model, fields, self.cameras, self.height,
@@ -609,11 +631,88 @@ class ViewPool:
                 if starts:
                     send(index)
 
+    def submit_videos(self, states: Any, paths: Sequence[str | os.PathLike], fps: float,
+                      diagnostic_paths: Sequence[str | os.PathLike] | None = None,
+                      captions: Any = None, tag: Any = None) -> list[Any]:
+        """Render the views of T states (one video's frames) and write camera k's video to
+        ``paths[k]`` (and, with one caption per frame, the captioned video to
+        ``diagnostic_paths[k]``: ``video.write_camera_videos``) in one free worker, which
+        renders, draws and encodes while this process goes on. Waits for a free worker when
+        all are busy; returns the ``tag`` of every job finished since the last report (this
+        one's at once with 0 workers, which do it here). Byte for byte the same videos as in
+        this process. A failed job closes the pool and raises :class:`ViewWorkerError`."""
+        if self.closed:
+            raise ValueError("this ViewPool is closed")
+        fields = render.host_state_fields(self.model, physics_states(states))
+        paths = [os.fspath(path) for path in paths]
+        if len(paths) != len(self.cameras):
+            raise ValueError(f"got {len(paths)} video paths for this pool's {len(self.cameras)} "
+                             f"cameras {list(self.camera_names)}")
+        diagnostic = None if diagnostic_paths is None else [os.fspath(p) for p in diagnostic_paths]
+        if self._local is not None:
+            from mjx_hj.envs.video import write_camera_videos
+
+            start = time.perf_counter()
+            frames = self._local.render_fields(self.model, fields, self.cameras, self.height, self.width)
+            self._add_seconds({"render_s": time.perf_counter() - start,
+                               **write_camera_videos(frames, paths, fps, diagnostic, captions)})
+            self._videos_done.append(tag)
+            return self.finished_videos()
+        try:
+            if len(self._video_jobs) == self.workers:
+                self._collect_videos(wait_for=1)
+            index = next(i for i in range(self.workers) if i not in self._video_jobs)
+            self._send(index, ("videos", tag, fields, paths, float(fps), diagnostic, captions))
+            self._video_jobs[index] = tag
+        except BaseException:
+            self.close()
+            raise
+        return self.finished_videos()
+
+    def finished_videos(self, wait: bool = False) -> list[Any]:
+        """Tags of the video jobs finished since the last report; ``wait``: all in flight."""
+        try:
+            self._collect_videos(wait_for=len(self._video_jobs) if wait else 0)
+        except BaseException:
+            self.close()
+            raise
+        done, self._videos_done = self._videos_done, []
+        return done
+
+    def _collect_videos(self, wait_for: int) -> None:
+        """Take the reports of finished video jobs, waiting until ``wait_for`` have come."""
+        connections = self._workers.connections
+        got = 0
+        while self._video_jobs:
+            busy = list(self._video_jobs)
+            start = time.perf_counter()
+            ready = multiprocessing.connection.wait([connections[i] for i in busy],
+                                                    None if got < wait_for else 0)
+            self.video_seconds["wait_s"] += time.perf_counter() - start
+            if not ready:
+                return
+            for index in [i for i in busy if connections[i] in ready]:
+                kind, payload = self._receive(index)
+                tag = self._video_jobs.pop(index)
+                if kind == "error":
+                    kind_name, message, trace = payload
+                    raise ViewWorkerError(f"view worker {index} failed on video job {tag!r}: "
+                                          f"{kind_name}: {message}\n{trace}")
+                tag, seconds = payload
+                self._add_seconds(seconds)
+                self._videos_done.append(tag)
+                got += 1
+
+    def _add_seconds(self, seconds: dict[str, float]) -> None:
+        for key, value in seconds.items():
+            self.video_seconds[key] += value
+
     def close(self) -> None:
         """Stop the workers (or free this process's GL context) and the shared buffer."""
         if self._local is not None:
             self._local.close()
             self._local = None
+        self._video_jobs.clear()  # abandoned: a worker told to stop finishes or is terminated
         self._finalizer()
 
     def __enter__(self) -> ViewPool:

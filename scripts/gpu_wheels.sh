@@ -2,7 +2,9 @@
 # Here (not on the device): fetch what a device call carries, into the two ignored folders
 #   .whl/  cp312 wheels of the packages the device image may lack (mujoco pinned as in
 #          pyproject.toml; MJX's test meshes, 6.5 MB of its 7.3 MB wheel, stripped so that wheels + repository stay
-#          under the 64 MiB a call may carry);
+#          under the 64 MiB a call may carry), and imageio-ffmpeg's wheel (0.7.0) without its 80 MB ffmpeg,
+#          which travels xz-compressed (21 MB) as .whl/ffmpeg.xz (gpu_env.sh unpacks it: the
+#          image has no ffmpeg, and the dataset's videos need one);
 #   .gl/   the libEGL/libglvnd debs of the device README (headless MuJoCo rendering).
 # scripts/gpu_env.sh (on the device) installs only the wheels the image does not already provide.
 # Usage: bash scripts/gpu_wheels.sh     then carry [".whl", ".gl"] in each device call.
@@ -18,18 +20,22 @@ plat="--only-binary=:all: --python-version 3.12 --implementation cp --platform m
 # has had it; gpu_env.sh stops with the list of what is missing if not. The package list and
 # its versions: scripts/gpu_wheels_needed.py (from pyproject.toml).
 python3 -m pip download -q --no-deps $plat -d .whl $(python3 scripts/gpu_wheels_needed.py --download-specs)
-python3 - .whl/mujoco_mjx-*.whl <<'PY'
-import os, sys, zipfile
-wheel = sys.argv[1]; test_data = "mujoco/mjx/test_data/"
-with zipfile.ZipFile(wheel) as src, zipfile.ZipFile(wheel + ".tmp", "w", zipfile.ZIP_DEFLATED) as out:
-    for item in src.infolist():
-        if item.filename.startswith(test_data):
-            continue
-        data = src.read(item)
-        if item.filename.endswith(".dist-info/RECORD"):
-            data = b"".join(line for line in data.splitlines(True) if not line.startswith(test_data.encode()))
-        out.writestr(item, data)
-os.replace(wheel + ".tmp", wheel)
+python3 - .whl/mujoco_mjx-*.whl .whl/imageio_ffmpeg-*.whl <<'PY'
+import lzma, os, sys, zipfile
+# Drop MJX's test data, and imageio-ffmpeg's binary (kept apart, xz-compressed).
+for wheel, dropped in ((sys.argv[1], "mujoco/mjx/test_data/"), (sys.argv[2], "imageio_ffmpeg/binaries/ffmpeg-")):
+    with zipfile.ZipFile(wheel) as src, zipfile.ZipFile(wheel + ".tmp", "w", zipfile.ZIP_DEFLATED) as out:
+        for item in src.infolist():
+            data = src.read(item)
+            if item.filename.startswith(dropped):
+                if "ffmpeg" in dropped:
+                    with lzma.open(".whl/ffmpeg.xz", "wb", preset=9) as binary:
+                        binary.write(data)
+                continue
+            if item.filename.endswith(".dist-info/RECORD"):
+                data = b"".join(line for line in data.splitlines(True) if not line.startswith(dropped.encode()))
+            out.writestr(item, data)
+    os.replace(wheel + ".tmp", wheel)
 PY
 o='-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists=/tmp/amd64'
 mkdir -p /tmp/amd64/partial && apt-get $o update > /dev/null

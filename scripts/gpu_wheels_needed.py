@@ -30,10 +30,20 @@ IMPORTS = {
     "humanize": "humanize", "simplejson": "simplejson", "aiofiles": "aiofiles",
     "prometheus-client": "prometheus_client", "tensorboardx": "tensorboardX", "imageio": "imageio",
     "matplotlib": "matplotlib", "kiwisolver": "kiwisolver", "contourpy": "contourpy", "cycler": "cycler",
-    "pyparsing": "pyparsing", "python-dateutil": "dateutil",
+    "pyparsing": "pyparsing", "python-dateutil": "dateutil", "imageio-ffmpeg": "imageio_ffmpeg",
 }
+# On the device image (KINDS.md's package list, read 2026-11-17) with no floor in pyproject.toml,
+# or one years old (imageio 2.30, matplotlib 3.8): not downloaded, so that the wheels, the
+# ffmpeg binary (scripts/gpu_wheels.sh) and the repository fit in the 64 MiB a call carries.
+ON_THE_IMAGE = ("absl-py", "aiofiles", "etils", "humanize", "msgpack", "treescope", "simplejson",
+                "prometheus-client", "imageio", "matplotlib", "kiwisolver", "contourpy", "cycler",
+                "pyparsing", "python-dateutil")
+# Carried at this version, within pyproject.toml's range: imageio-ffmpeg 0.7.0's ffmpeg (7.0.2)
+# xz-compresses to 21 MB, 0.8's (ffmpeg 9) to 48 MB, more than the call's 64 MiB leave.
+DEVICE_VERSIONS = {"imageio-ffmpeg": "0.7.0"}
 # Imported by the project or its carried packages, never carried (too big): must be on the host.
-HOST_ONLY = ("jax", "numpy", "scipy", "tensorstore", "PIL", "yaml")
+HOST_ONLY = ("jax", "numpy", "scipy", "tensorstore", "PIL", "yaml",
+             *(IMPORTS[name] for name in ON_THE_IMAGE))
 
 
 def normalized(name: str) -> str:
@@ -54,8 +64,10 @@ def download_specs() -> list[str]:
     versions = project_versions()
     versions[normalized("mujoco-core")] = versions[normalized("mujoco")]
     specs = []
-    for name in (*PINNED, *IMPORTS):
+    for name in (*PINNED, *(n for n in IMPORTS if n not in ON_THE_IMAGE)):
         op, version = versions.get(normalized(name), ("", ""))
+        if name in DEVICE_VERSIONS:
+            op, version = "==", DEVICE_VERSIONS[name]
         specs.append(f"{name}{op}{version}")
     return specs
 

@@ -189,7 +189,7 @@ write = b._write_text
 def write_then_die(path, text):
     # The crash: SIGKILL halfway through writing trajectory 1 (its CSV is written, the rest not).
     write(path, text)
-    if path.parent.name == ".tmp-traj_000001" and path.name == "data.csv":
+    if path.parent.name.startswith(b.TMP_PREFIX) and path.parent.name.endswith("-traj_000001") and path.name == "data.csv":
         os.kill(os.getpid(), signal.SIGKILL)
 
 b._write_text = write_then_die
@@ -210,11 +210,12 @@ def test_killed_build_resumes_to_the_same_dataset(built, tmp_path):
     assert proc.returncode == -9, proc.stderr[-2000:]
     traj = killed / "trajectories"
     assert (traj / "traj_000000" / "metadata.json").is_file()
-    assert not (traj / "traj_000001").exists() and (traj / ".tmp-traj_000001" / "data.csv").is_file()
+    (unfinished,) = traj.glob(f"{b.TMP_PREFIX}*-traj_000001")  # named after the killed build
+    assert not (traj / "traj_000001").exists() and (unfinished / "data.csv").is_file()
     assert not chk.check(killed).ok  # unfinished: check says so
     report = b.build(CONFIG, killed)  # same program as the fixture's: no new compile
     assert (report.built, report.skipped) == (2, 1)
-    assert not (traj / ".tmp-traj_000001").exists()
+    assert not list(traj.glob(f"{b.TMP_PREFIX}*"))
     for i in range(3):
         for name in ("data.csv", "metadata.json", "summary.txt"):
             assert (traj / b.traj_name(i) / name).read_bytes() == (out / "trajectories" / b.traj_name(i) / name).read_bytes()

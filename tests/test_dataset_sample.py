@@ -17,7 +17,7 @@ from mjx_hj.cli import main
 from mjx_hj.dataset import build as b
 from mjx_hj.dataset import check as chk
 from mjx_hj.dataset import labels as lab
-from mjx_hj.envs.video import write_mp4
+from mjx_hj.envs.video import overlay_text, write_mp4
 
 SAMPLE = Path(__file__).resolve().parents[1] / "docs" / "dataset_sample"
 CAMERAS = ("agentview", "wristview")
@@ -117,7 +117,7 @@ def test_diagnostic_overlay_draws_the_labels_deterministically():
                            "black book: 30.0 cm", "FAILURE"]
     frames = np.full((2, 128, 128, 3), 90, np.uint8)
     frames[:, 64:] = 200  # a two-tone "scene"
-    out = b.diagnostic_frames(frames, captions)
+    out = overlay_text(frames, captions)
     assert out.shape == frames.shape and out.dtype == np.uint8
     changed = np.any(out != frames, -1)  # [T, H, W]
     # Text and its band at the top-left, nothing at the bottom-right.
@@ -126,9 +126,9 @@ def test_diagnostic_overlay_draws_the_labels_deterministically():
     # Frame 1 has one line more (FAILURE): its band reaches lower than frame 0's.
     rows = lambda t: np.nonzero(changed[t].any(1))[0].max()
     assert rows(1) > rows(0)
-    np.testing.assert_array_equal(out, b.diagnostic_frames(frames, captions))  # deterministic
+    np.testing.assert_array_equal(out, overlay_text(frames, captions))  # deterministic
     with pytest.raises(ValueError, match="captions"):
-        b.diagnostic_frames(frames, captions[:1])
+        overlay_text(frames, captions[:1])
 
 
 def test_constraint_names_the_obstacles_in_the_way():

@@ -196,6 +196,21 @@ def test_overlay_text_marks_filter_steps_with_a_red_border():
         video.overlay_text(frames, ["a", "b"])
 
 
+def test_overlay_text_on_views_draws_each_caption_once_for_all_views():
+    """[T, V, H, W, 3]: each view gets exactly what overlaying it alone gives; the text is
+    white on a darkened band at the top-left, and the rest of the frame is untouched."""
+    rng = np.random.default_rng(0)
+    views = rng.integers(60, 200, size=(2, 3, HEIGHT, WIDTH, 3), dtype=np.uint8)
+    captions = [["step 0", "grasp: none"], ["step 1", "FAILURE"]]
+    out = video.overlay_text(views, captions, intervened=[False, True])
+    assert out.shape == views.shape
+    for v in range(3):
+        np.testing.assert_array_equal(out[:, v], video.overlay_text(views[:, v], captions, intervened=[False, True]))
+    band = out[0, :, :8, :20].astype(int) - views[0, :, :8, :20]
+    assert (band <= 0).mean() > 0.5 and out[0, :, :20, :40].max() > 240  # darkened, white text
+    np.testing.assert_array_equal(out[0, :, HEIGHT // 2:], views[0, :, HEIGHT // 2:])
+
+
 def test_rollout_to_mp4_for_an_mjx_env(env, rollout, tmp_path):
     intervened = np.arange(12) % 3 == 0
     path = video.rollout_to_mp4(env, rollout, tmp_path / "rollout.mp4", camera="wristview",

@@ -14,6 +14,7 @@ import pytest
 
 import mjx_hj.cli
 import mjx_hj.envs as envs_lib
+from mjx_hj.dataset.reader import read_video
 from mjx_hj.envs import render, views
 
 SIZE = 32
@@ -103,6 +104,44 @@ def test_a_dead_worker_fails_the_call_and_the_pool_reaps_every_worker(env, state
     assert pool.closed and process.poll() is not None
     with pytest.raises(ValueError, match="closed"):
         pool.render(states)
+
+
+def _video_paths(root, tag):
+    return ([root / f"{tag}_{c}.mp4" for c in CAMERAS], [root / f"{tag}_{c}_d.mp4" for c in CAMERAS])
+
+
+def test_video_jobs_in_workers_write_the_bytes_of_this_process(env, states, pool, tmp_path):
+    """Two trajectories' videos (raw and captioned) rendered and encoded in the pool's workers
+    while this process goes on are byte for byte those written here (workers 0)."""
+    captions = [[f"step {t}"] for t in range(BATCH)]
+    reported = []
+    for tag in ("a", "b"):
+        raw, diagnostic = _video_paths(tmp_path / "pool", tag)
+        reported += pool.submit_videos(states if tag == "a" else states[::-1], raw, 10, diagnostic,
+                                       captions, tag=tag)
+    with pytest.raises(RuntimeError, match="in flight"):
+        pool.render(states)  # the workers are busy with the videos
+    reported += pool.finished_videos(wait=True)
+    assert sorted(reported) == ["a", "b"] and pool.finished_videos() == []
+    with views.ViewPool(env, CAMERAS, SIZE, SIZE, workers=0) as local:
+        raw, diagnostic = _video_paths(tmp_path / "here", "a")
+        assert local.submit_videos(states, raw, 10, diagnostic, captions, tag="a") == ["a"]
+    for name in [p.name for p in sum(_video_paths(tmp_path / "here", "a"), [])]:
+        assert (tmp_path / "pool" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
+    clips = [read_video(p) for p in _video_paths(tmp_path / "pool", "a")[0]]
+    assert all(len(c) == BATCH for c in clips)
+    assert (tmp_path / "pool" / "a_agentview.mp4").read_bytes() != (tmp_path / "pool" / "b_agentview.mp4").read_bytes()
+    with pytest.raises(ValueError, match="got 1 video paths for this pool's 3 cameras"):
+        pool.submit_videos(states, raw[:1], 10)
+
+
+def test_a_failed_video_job_names_its_tag_and_closes_the_pool(env, states, tmp_path):
+    pool = views.ViewPool(env, (render.AGENT_VIEW,), SIZE, SIZE, workers=1)
+    (tmp_path / "a_file").write_text("not a directory")
+    pool.submit_videos(states, [tmp_path / "a_file" / "clip.mp4"], 10, tag="traj_7")
+    with pytest.raises(views.ViewWorkerError, match="video job 'traj_7'.*FileExistsError"):
+        pool.finished_videos(wait=True)
+    assert pool.closed
 
 
 def test_every_task_scene_has_the_cameras():

@@ -63,6 +63,7 @@ FORMAT_VERSION = 1
 INSTRUCTION = "put the red block in the goal region"
 GOAL = "(In red_block goal_region)"
 TRAJ_DIR = "trajectories"
+TMP_PREFIX = ".tmp-"  # a trajectory directory being written (renamed when complete)
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "grip")
 
 
@@ -440,17 +441,13 @@ def diagnostic_captions(object_names: tuple[str, ...], obstacle_names: tuple[str
     return out
 
 
-def diagnostic_frames(frames: np.ndarray, captions: list[list[str]]) -> np.ndarray:
-    """``frames`` [T, H, W, 3] with ``captions[t]`` drawn on frame t (the diagnostic video)."""
-    from mjx_hj.envs.video import overlay_text
-
-    return overlay_text(frames, captions)
-
-
-def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index: int, result: dict[str, Any],
-                     views: "ViewPool | None") -> dict[str, Any]:
-    """Write trajectory ``index`` (host arrays of one batch member) atomically; returns its metadata.
-    ``views`` renders the config's cameras (None: no cameras)."""
+def start_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index: int, result: dict[str, Any],
+                     views: "ViewPool | None") -> tuple[list[int], dict[str, tuple[Path, Path, dict[str, Any]]]]:
+    """Write trajectory ``index`` (host arrays of one batch member) into its temporary directory:
+    its CSV here, its videos by ``views`` (None: no cameras), whose workers render and encode
+    them while the build goes on (:meth:`ViewPool.submit_videos`). Returns the indices of the
+    trajectories whose videos are now done (this one's at once without cameras) and, for this
+    one, what :func:`finish_trajectory` needs."""
     length = int(result["length"])
     rec = {k: np.asarray(v) for k, v in result["records"].items()}
     rows = table(env, rec, length)
@@ -489,7 +486,9 @@ def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
         "thresholds": {"contact_tol_m": lab.CONTACT_TOL, "topple_deg": lab.TOPPLE_DEG, "displaced_m": lab.DISPLACED_M},
     }
     final = out / TRAJ_DIR / traj_name(index)
-    tmp = out / TRAJ_DIR / f".tmp-{traj_name(index)}"
+    # This build's own name: a view worker of a killed build may still be finishing a video in
+    # the old one (build() removes those).
+    tmp = out / TRAJ_DIR / f"{TMP_PREFIX}{os.getpid()}-{traj_name(index)}"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -498,26 +497,56 @@ def write_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
     writer.writerow(columns(env))
     writer.writerows(rows)
     _write_text(tmp / "data.csv", buf.getvalue())
-    if config.cameras:
-        from mjx_hj.envs.video import write_mp4
+    pending = (tmp, final, meta)
+    if not config.cameras:
+        return [index], {"pending": pending}
+    states = types.SimpleNamespace(
+        qpos=rec["qpos"][:length], qvel=rec["qvel"][:length],
+        mocap_pos=np.broadcast_to(np.asarray(result["mocap_pos"]), (length, *np.shape(result["mocap_pos"]))),
+        mocap_quat=np.broadcast_to(np.asarray(result["mocap_quat"]), (length, *np.shape(result["mocap_quat"]))))
+    (tmp / "videos").mkdir()
+    paths = [tmp / "videos" / f"{cam}.mp4" for cam in config.cameras]
+    diagnostic = captions = None
+    if config.diagnostic:
+        diagnostic = [tmp / "videos" / f"{cam}{DIAGNOSTIC_SUFFIX}.mp4" for cam in config.cameras]
+        captions = diagnostic_captions(env.object_names, env.obstacle_names, rec, length, designated)
+    done = views.submit_videos(states, paths, config.fps, diagnostic, captions, tag=index)
+    return done, {"pending": pending}
 
-        states = types.SimpleNamespace(
-            qpos=rec["qpos"][:length], qvel=rec["qvel"][:length],
-            mocap_pos=np.broadcast_to(np.asarray(result["mocap_pos"]), (length, *np.shape(result["mocap_pos"]))),
-            mocap_quat=np.broadcast_to(np.asarray(result["mocap_quat"]), (length, *np.shape(result["mocap_quat"]))))
-        (tmp / "videos").mkdir()
-        captions = (diagnostic_captions(env.object_names, env.obstacle_names, rec, length, designated)
-                    if config.diagnostic else None)
-        every_view = views.render(states)  # [T, cameras, H, W, 3], all cameras in one pass
-        for k, cam in enumerate(config.cameras):
-            frames = every_view[:, k]
-            write_mp4(frames, tmp / "videos" / f"{cam}.mp4", fps=config.fps)
-            if captions is not None:
-                write_mp4(diagnostic_frames(frames, captions), tmp / "videos" / f"{cam}{DIAGNOSTIC_SUFFIX}.mp4", fps=config.fps)
+
+def finish_trajectory(pending: tuple[Path, Path, dict[str, Any]]) -> dict[str, Any]:
+    """Complete a trajectory whose CSV and videos are written: its summary and metadata (last:
+    they mark the directory complete), then the rename to its final name; returns the metadata."""
+    tmp, final, meta = pending
     _write_text(tmp / "summary.txt", _summary(meta))
-    _write_text(tmp / "metadata.json", json.dumps(meta, indent=1))  # last: marks the directory complete
+    _write_text(tmp / "metadata.json", json.dumps(meta, indent=1))
     os.replace(tmp, final)
     return meta
+
+
+class TrajectoryWriter:
+    """Writes a build's trajectories, their videos in the view pool's workers: the physics
+    steps on while earlier trajectories render and encode (the GPU build's bottleneck is the
+    host's rendering and encoding). A trajectory counts once its directory is complete."""
+
+    def __init__(self, out: Path, config: DatasetConfig, env: DatasetScene, views: "ViewPool | None"):
+        self.out, self.config, self.env, self.views = out, config, env, views
+        self.pending: dict[int, tuple[Path, Path, dict[str, Any]]] = {}
+
+    def write(self, index: int, result: dict[str, Any]) -> int:
+        """Start trajectory ``index``; returns how many trajectories are now complete."""
+        done, started = start_trajectory(self.out, self.config, self.env, index, result, self.views)
+        self.pending[index] = started["pending"]
+        return self._finish(done)
+
+    def drain(self) -> int:
+        """Wait for every video in flight; returns how many trajectories that completed."""
+        return self._finish(self.views.finished_videos(wait=True) if self.views is not None else [])
+
+    def _finish(self, done: list[int]) -> int:
+        for index in done:
+            finish_trajectory(self.pending.pop(index))
+        return len(done)
 
 
 INDEX_COLUMNS = ("trajectory", "layout_family", "task", "obstacles", "constraint", "violation", "success",
@@ -552,6 +581,10 @@ class BuildReport:
     steady_s: float = 0.0  # their wall time (physics, rendering, writing; no compile)
     lane_iterations: int = 0  # scan iterations the batch lanes ran (B per iteration)
     active_iterations: int = 0  # of them, iterations that recorded a trajectory's state
+    physics_s: float = 0.0  # of ``seconds``, the program calls (compile included) and their transfer
+    # Video jobs (ViewPool.video_seconds): render_s, draw_s, encode_s summed over the view
+    # workers' jobs, wait_s this process waiting for them (part of ``seconds``).
+    video_seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def lane_use(self) -> float:
@@ -584,13 +617,16 @@ def build(config: DatasetConfig, out: str | os.PathLike,
           progress: Callable[[dict[str, Any]], None] | None = None, workers: int = 0) -> BuildReport:
     """Build (or resume) the dataset in ``out``; returns what was built and skipped.
 
-    ``workers``: render processes for the videos (:class:`~mjx_hj.envs.views.ViewPool`; 0 draws
-    in this process). Not part of the dataset's identity: any count writes the same bytes."""
+    ``workers``: view processes (:class:`~mjx_hj.envs.views.ViewPool`) that each render and
+    encode one trajectory's videos while the physics steps on (0: all in this process). Not
+    part of the dataset's identity: any count writes the same bytes."""
     out = Path(out)
     env = scene_for(config.scene_config())  # checks the family and distractor names
     out.mkdir(parents=True, exist_ok=True)
     check_config(out, config)
     (out / TRAJ_DIR).mkdir(exist_ok=True)
+    for unfinished in (out / TRAJ_DIR).glob(f"{TMP_PREFIX}*"):  # an earlier build's trajectories in flight
+        shutil.rmtree(unfinished, ignore_errors=True)
     views = None
     if config.cameras:
         from mjx_hj.envs.views import ViewPool
@@ -600,7 +636,12 @@ def build(config: DatasetConfig, out: str | os.PathLike,
     tally = _Tally(config, progress)
     try:
         loop = _build_refill if config.rollout == "refill" else _build_chunked
-        loop(config, out, env, views, tally)
+        writer = TrajectoryWriter(out, config, env, views)
+        loop(config, out, env, writer, tally)
+        started = time.perf_counter()
+        tally.finished(writer.drain(), started, steady=True)  # the last videos, never the compile
+        if views is not None:
+            tally.video_seconds = dict(views.video_seconds)
     finally:
         if views is not None:
             views.close()
@@ -616,12 +657,16 @@ class _Tally:
     def __init__(self, config: DatasetConfig, progress: Callable[[dict[str, Any]], None] | None):
         self.config, self.progress = config, progress
         self.built = self.skipped = self.steady_built = self.lane_iterations = self.active_iterations = 0
-        self.busy = self.compile_s = self.steady_s = 0.0
+        self.busy = self.compile_s = self.steady_s = self.physics_s = 0.0
+        self.video_seconds: dict[str, float] = {}
 
     def physics(self, started: float, first: bool) -> None:
-        """After the first program call: its wall time is the compile plus one call of physics."""
+        """After a program call started at ``started`` (the first one's wall time is the
+        compile plus one call of physics)."""
+        elapsed = time.perf_counter() - started
+        self.physics_s += elapsed
         if first:
-            self.compile_s = time.perf_counter() - started
+            self.compile_s = elapsed
 
     def finished(self, count: int, started: float, steady: bool) -> None:
         """``count`` trajectories written since ``started``; ``steady``: none of it was the compile."""
@@ -641,10 +686,12 @@ class _Tally:
     def report(self) -> "BuildReport":
         return BuildReport(built=self.built, skipped=self.skipped, seconds=self.busy, compile_s=self.compile_s,
                            steady_built=self.steady_built, steady_s=self.steady_s,
-                           lane_iterations=self.lane_iterations, active_iterations=self.active_iterations)
+                           lane_iterations=self.lane_iterations, active_iterations=self.active_iterations,
+                           physics_s=self.physics_s, video_seconds=dict(self.video_seconds))
 
 
-def _build_chunked(config: DatasetConfig, out: Path, env: DatasetScene, views, tally: _Tally) -> None:
+def _build_chunked(config: DatasetConfig, out: Path, env: DatasetScene, writer: TrajectoryWriter,
+                   tally: _Tally) -> None:
     """Chunks of ``num_envs`` consecutive trajectories, each stepped ``settle + max_steps``."""
     program = trajectory_program(config)
     B = config.num_envs
@@ -662,12 +709,12 @@ def _build_chunked(config: DatasetConfig, out: Path, env: DatasetScene, views, t
         total = config.settle_steps + config.max_steps + 1
         tally.lane_iterations += B * total
         tally.active_iterations += int(np.minimum(np.asarray(result["length"]) + config.settle_steps, total).sum())
-        for i in todo:
-            write_trajectory(out, config, env, i, jax.tree_util.tree_map(lambda x: x[i - c * B], result), views)
-        tally.finished(len(todo), started, steady=not first)
+        written = sum(writer.write(i, jax.tree_util.tree_map(lambda x: x[i - c * B], result)) for i in todo)
+        tally.finished(written, started, steady=not first)
 
 
-def _build_refill(config: DatasetConfig, out: Path, env: DatasetScene, views, tally: _Tally) -> None:
+def _build_refill(config: DatasetConfig, out: Path, env: DatasetScene, writer: TrajectoryWriter,
+                  tally: _Tally) -> None:
     """``num_envs`` lanes; a lane whose trajectory is complete takes the next missing one."""
     new_lanes, segment = _refill_program(*_program_args(config))
     B = config.num_envs
@@ -711,8 +758,7 @@ def _build_refill(config: DatasetConfig, out: Path, env: DatasetScene, views, ta
                 member = dict(records={k: v[config.settle_steps :] for k, v in recs.items()},
                               length=_trajectory_length(lane_alive, config.settle_steps, config.max_steps),
                               **jax.tree_util.tree_map(lambda x: x[b], fixed))
-                write_trajectory(out, config, env, lane_of[b], member, views)
-                written += 1
+                written += writer.write(lane_of[b], member)
                 lane_of[b], parts[b] = None, []
         tally.finished(written, started, steady=calls > 0)
         calls += 1

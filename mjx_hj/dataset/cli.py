@@ -54,7 +54,8 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--policy", default=d.policy,
                    help="a trained nominal (`mjx-hj dataset policy`) instead of the scripted one")
     b.add_argument("--workers", type=int, default=0,
-                   help="render processes for the videos (0: draw in this process); the same bytes for any count")
+                   help="processes that render and encode trajectories' videos while the physics goes on "
+                        "(0: all in this process); the same bytes for any count")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=run_build)
     c = sub.add_parser("check", help="counts, rows vs video frames, labels vs distances")
@@ -106,6 +107,14 @@ def run_build(args: argparse.Namespace) -> int:
     use = f"; lanes used {report.lane_use:.0%} of their steps" if report.lane_iterations else ""
     print(f"dataset {out}: built {report.built}, kept {report.skipped} from before; {rate} in all "
           f"(first program call with compile {report.compile_s:.1f} s{steady}){use}", file=sys.stdout, flush=True)
+    if report.seconds:
+        print(f"  this process: {report.physics_s:.1f} s physics (compile included), "
+              f"{report.video_seconds.get('wait_s', 0.0):.1f} s waiting for view workers, "
+              f"{report.seconds - report.physics_s - report.video_seconds.get('wait_s', 0.0):.1f} s writing", flush=True)
+    if report.video_seconds.get("render_s"):
+        v = report.video_seconds
+        print(f"  videos ({args.workers or 'no'} view workers), worker-seconds: render {v['render_s']:.1f}, "
+              f"captions {v['draw_s']:.1f}, encode {v['encode_s']:.1f}", flush=True)
     return 0
 
 
