@@ -15,10 +15,14 @@
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
 #          session 18's runs of 170 / 90 / 120 s on an H200 all ran out before printing, so
 #          each now has 260 s and the K = 8 sweep ratio has a call of its own (`bench_sweep`).
-#   dataset [N]: issue 14's GPU rate, N (default 500) trajectories with all six cameras at 256 x 256,
+#   dataset [N]: issue 14's GPU rate, N (default 200) trajectories with all six cameras at 256 x 256,
 #          raw and diagnostic videos, 14 view processes rendering and encoding while the
-#          physics steps (the build is cut at 480 s: the progress lines carry the rate); the
-#          card, the index and one trajectory come back.
+#          physics steps; first the six views' render rate with and without the videos' 4x
+#          multisampling. Session 19 (H100, 64 lanes, 500 asked, cut at 480 s): 0.56, then
+#          0.67 trajectories/s with captions drawn once and x264 veryfast, at a load of only
+#          6-9 on 16 cores: not the host's CPU. Its split never printed (the build was cut);
+#          now a cut build prints it (SIGTERM), and the lanes are 256 (a GPU step costs about
+#          the same at any width).
 # Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] | bench | bench_sweep | dataset [N]
 set -u
 mode=$1
@@ -47,16 +51,19 @@ bench_sweep)
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
   ( time timeout 540 python3 -P -m mjx_hj.cli $b --hidden-size 256 --depth 3 --sweep 8 ) 2>&1 | tee "$OUT/sg_256_sweep8.txt" ;;
 dataset)
-  n=${2:-500}
+  n=${2:-200}
   nproc; python3 -c "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"
-  ( time timeout 480 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs 64 \
-      --cameras agentview frontview birdview sideview galleryview wristview --size 256 --workers 14 ) \
-    > "$OUT/build.log" 2>&1
-  grep -v "^dataset build \[" "$OUT/build.log"; grep "^dataset build \[" "$OUT/build.log" | awk 'NR % 25 == 0'
-  tail -2 "$OUT/build.log"; uptime
-  python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -40 "$OUT/card.md"
+  six=agentview,frontview,birdview,sideview,galleryview,wristview
+  for m in 4 0; do
+    timeout 90 python3 -P -m mjx_hj.cli bench render --task safe_grab --size 256 --views $six --workers 14 \
+      --batch 1024 --repeats 2 --multisamples $m
+  done
+  ( time timeout 400 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs 256 \
+      --cameras ${six//,/ } --size 256 --workers 14 ) > "$OUT/build.log" 2>&1
+  grep -v "^dataset build \[" "$OUT/build.log"; grep "^dataset build \[" "$OUT/build.log" | awk 'NR % 10 == 0'
+  uptime
+  python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -12 "$OUT/card.md"
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null
-  du -sh /tmp/ds; ls /tmp/ds/trajectories | head -3
   tar czf "$OUT/traj_000000.tgz" -C /tmp/ds/trajectories traj_000000 ;;
 *) echo "unknown mode $mode: expected sweep, vl, bench, bench_sweep or dataset" >&2; exit 2 ;;
 esac

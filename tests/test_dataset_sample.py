@@ -184,3 +184,28 @@ def test_settings_of_an_older_build_are_refused_not_defaulted():
     del raw["designation"], raw["diagnostic"]
     with pytest.raises(ValueError, match=r"lacks fields \['designation', 'diagnostic'\]"):
         b.DatasetConfig.from_json(raw)
+
+
+def test_a_build_cut_by_sigterm_reports_what_it_measured(tmp_path, monkeypatch, capsys):
+    """`timeout` stops a build with SIGTERM: the CLI prints the split measured so far (as for a
+    finished build) and exits 130. The build here reports one trajectory, then gets the signal."""
+    import os
+    import signal
+
+    def long_build(config, out, progress=None, workers=0):
+        report = b.BuildReport(built=1, skipped=0, seconds=4.0, compile_s=2.0, steady_built=1, steady_s=2.0,
+                               physics_s=2.5, video_seconds={"render_s": 3.0, "draw_s": 0.5, "encode_s": 1.0,
+                                                             "wait_s": 1.0})
+        progress({"done": 1, "of": config.trajectories, "built": 1, "rate": 0.5, "eta_s": 2.0, "report": report})
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("SIGTERM did not stop the build")
+
+    monkeypatch.setattr(b, "build", long_build)
+    before = signal.getsignal(signal.SIGTERM)
+    code = main(["dataset", "build", "--trajectories", "3", "--out", str(tmp_path / "ds"), "--quiet"])
+    out = capsys.readouterr().out
+    assert code == 130
+    assert "interrupted" in out and "built 1, kept 0" in out
+    assert "2.5 s physics" in out and "1.0 s waiting for view workers, 0.5 s writing" in out
+    assert "render 3.0, captions 0.5, encode 1.0" in out
+    assert signal.getsignal(signal.SIGTERM) == before  # the handler is the build's only

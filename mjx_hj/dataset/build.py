@@ -634,14 +634,13 @@ def build(config: DatasetConfig, out: str | os.PathLike,
         # the videos keep the model's anti-aliasing (multisamples None), as render_rollout's do
         views = ViewPool(env.mj_model, config.cameras, config.size, config.size, workers=workers, multisamples=None)
     tally = _Tally(config, progress)
+    tally.views = views
     try:
         loop = _build_refill if config.rollout == "refill" else _build_chunked
         writer = TrajectoryWriter(out, config, env, views)
         loop(config, out, env, writer, tally)
         started = time.perf_counter()
         tally.finished(writer.drain(), started, steady=True)  # the last videos, never the compile
-        if views is not None:
-            tally.video_seconds = dict(views.video_seconds)
     finally:
         if views is not None:
             views.close()
@@ -658,7 +657,7 @@ class _Tally:
         self.config, self.progress = config, progress
         self.built = self.skipped = self.steady_built = self.lane_iterations = self.active_iterations = 0
         self.busy = self.compile_s = self.steady_s = self.physics_s = 0.0
-        self.video_seconds: dict[str, float] = {}
+        self.views: "ViewPool | None" = None  # whose video_seconds the report carries
 
     def physics(self, started: float, first: bool) -> None:
         """After a program call started at ``started`` (the first one's wall time is the
@@ -681,13 +680,15 @@ class _Tally:
             # After the first call the rate leaves the compile out (it is paid once).
             rate = self.steady_built / self.steady_s if self.steady_s else self.built / max(self.busy, 1e-9)
             self.progress({"done": done, "of": self.config.trajectories, "built": self.built, "rate": rate,
-                           "eta_s": (self.config.trajectories - done) / rate if rate else float("inf")})
+                           "eta_s": (self.config.trajectories - done) / rate if rate else float("inf"),
+                           "report": self.report()})
 
     def report(self) -> "BuildReport":
         return BuildReport(built=self.built, skipped=self.skipped, seconds=self.busy, compile_s=self.compile_s,
                            steady_built=self.steady_built, steady_s=self.steady_s,
                            lane_iterations=self.lane_iterations, active_iterations=self.active_iterations,
-                           physics_s=self.physics_s, video_seconds=dict(self.video_seconds))
+                           physics_s=self.physics_s,
+                           video_seconds=dict(self.views.video_seconds) if self.views is not None else {})
 
 
 def _build_chunked(config: DatasetConfig, out: Path, env: DatasetScene, writer: TrajectoryWriter,

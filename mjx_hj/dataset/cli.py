@@ -13,6 +13,7 @@ Rerunning ``build`` on the same ``--out`` with the same settings finishes an int
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from typing import Any
 
@@ -93,29 +94,49 @@ def run_build(args: argparse.Namespace) -> int:
         solver_iterations=args.solver_iterations, rollout=args.rollout, policy=args.policy)
 
     bar = ProgressBar("dataset build", config.trajectories, "trajectories")
+    latest: dict[str, Any] = {}
 
     def progress(info: dict[str, Any]) -> None:
+        latest.update(info)
         if not args.quiet:
             bar.update(info["done"], info["rate"], info["eta_s"])
 
+    # A build cut by its time limit (SIGTERM) reports what it measured, as an interrupted one does.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         report = build(config, out, progress=progress, workers=args.workers)
-    finally:
+    except KeyboardInterrupt:
         bar.close()
+        if "report" in latest:
+            print(f"dataset {out}: interrupted", flush=True)
+            print_report(out, latest["report"], args.workers)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        bar.close()
+    print_report(out, report, args.workers)
+    return 0
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+def print_report(out: Any, report: Any, workers: int) -> None:
+    """A build's counts, rates and where its time went (this process and the view workers)."""
     rate = f"{report.built / report.seconds:.2f} trajectories/s" if report.seconds else "nothing new"
     steady = f", {report.steady_rate:.2f} trajectories/s after it" if report.steady_s else ""
     use = f"; lanes used {report.lane_use:.0%} of their steps" if report.lane_iterations else ""
     print(f"dataset {out}: built {report.built}, kept {report.skipped} from before; {rate} in all "
           f"(first program call with compile {report.compile_s:.1f} s{steady}){use}", file=sys.stdout, flush=True)
+    wait = report.video_seconds.get("wait_s", 0.0)
     if report.seconds:
-        print(f"  this process: {report.physics_s:.1f} s physics (compile included), "
-              f"{report.video_seconds.get('wait_s', 0.0):.1f} s waiting for view workers, "
-              f"{report.seconds - report.physics_s - report.video_seconds.get('wait_s', 0.0):.1f} s writing", flush=True)
+        print(f"  this process: {report.physics_s:.1f} s physics (compile included), {wait:.1f} s waiting "
+              f"for view workers, {report.seconds - report.physics_s - wait:.1f} s writing", flush=True)
     if report.video_seconds.get("render_s"):
         v = report.video_seconds
-        print(f"  videos ({args.workers or 'no'} view workers), worker-seconds: render {v['render_s']:.1f}, "
+        print(f"  videos ({workers or 'no'} view workers), worker-seconds: render {v['render_s']:.1f}, "
               f"captions {v['draw_s']:.1f}, encode {v['encode_s']:.1f}", flush=True)
-    return 0
 
 
 def run_check(args: argparse.Namespace) -> int:
