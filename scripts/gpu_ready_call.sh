@@ -22,7 +22,9 @@
 #          0.67 trajectories/s with captions drawn once and x264 veryfast, at a load of only
 #          6-9 on 16 cores: not the host's CPU. Its split never printed (the build was cut);
 #          now a cut build prints it (SIGTERM), and the lanes are 256 (a GPU step costs about
-#          the same at any width).
+#          the same at any width). Had rendering taken the workers' time, that was 17 ms a
+#          camera frame per worker, slower than Mesa's llvmpipe on our 2-core CPU (3.5 ms at
+#          224 px): the GL vendor and renderer are printed first.
 # Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] | bench | bench_sweep | dataset [N]
 set -u
 mode=$1
@@ -54,6 +56,8 @@ dataset)
   n=${2:-200}
   nproc; python3 -c "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"
   six=agentview,frontview,birdview,sideview,galleryview,wristview
+  python3 -P -c "import mjx_hj, mujoco; c = mujoco.GLContext(64, 64); c.make_current(); from OpenGL import GL; \
+print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NVIDIA, not llvmpipe?
   for m in 4 0; do
     timeout 90 python3 -P -m mjx_hj.cli bench render --task safe_grab --size 256 --views $six --workers 14 \
       --batch 1024 --repeats 2 --multisamples $m
