@@ -31,6 +31,14 @@ from mjx_hj.envs.robot import FINGER_OPEN, GRASP_OFFSET, PandaScene
 
 # TCP orientation with the gripper pointing down and the fingers closing along world x.
 DOWN = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], np.float32)
+# The robot state's layout (PandaTask.robot_state), the first ROBOT_STATE_SIZE entries of every
+# task's GT observation: arm joint angles, arm joint speeds, TCP position, TCP orientation
+# (quaternion w, x, y, z), finger joints.
+ROBOT_JOINTS = slice(0, 7)
+ROBOT_JOINT_SPEEDS = slice(7, 14)
+ROBOT_TCP_POS = slice(14, 17)
+ROBOT_TCP_QUAT = slice(17, 21)
+ROBOT_FINGERS = slice(21, 23)
 ROBOT_STATE_SIZE = 23
 
 

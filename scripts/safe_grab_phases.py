@@ -25,13 +25,12 @@ import jax
 import numpy as np
 
 from mjx_hj import envs, safety_filter as safety, trained
-from mjx_hj.envs.manipulation import ROBOT_STATE_SIZE
+from mjx_hj.envs.manipulation import ROBOT_STATE_SIZE, ROBOT_TCP_POS
 from mjx_hj.eval.cli import detour_angles
 from mjx_hj.eval.oracle import LookaheadOracle, OraclePolicy
 from mjx_hj.eval.metrics import metrics_from_summaries, summarize_episode
 from mjx_hj.eval.rollout import EVAL_SEED, FilteredPolicy, episode_records, make_rollout, scene_keys
 
-TCP = slice(14, 17)  # the robot state's tcp_pos (mjx_hj.envs.manipulation)
 PHASES = ("never_grasped", "carry_stuck", "not_released", "dropped_near_goal", "success")
 
 
@@ -71,7 +70,7 @@ def print_trace(env, traj, scenes: list[int], every: int) -> None:
         for t in range(0, obs.shape[1], every):
             if not bool(traj.valid[e, t]):
                 break
-            print(f"  t {t:3d} tcp {obs[e, t, TCP].round(3)} block {obs[e, t, block].round(3)} "
+            print(f"  t {t:3d} tcp {obs[e, t, ROBOT_TCP_POS].round(3)} block {obs[e, t, block].round(3)} "
                   f"h {float(traj.h[e, t]):+.3f} intervened {int(traj.intervened[e, t])} "
                   f"fallback {int(traj.fallback[e, t])} success {float(traj.info['task_score'][e, t]):.0f}")
 

@@ -52,7 +52,9 @@ from mjx_hj.dataset.reader import DIAGNOSTIC_SUFFIX
 from mjx_hj.dataset.scene import DEFAULT_DISTRACTORS, LAYOUT_FAMILIES, RECEPTACLE, TASK_OBJECT, DatasetScene, DatasetSceneConfig
 from mjx_hj.envs import render
 from mjx_hj.envs.base import where_envs
-from mjx_hj.envs.manipulation import PickPlaceGains, pick_place_action, quat_yaw
+from mjx_hj.envs.manipulation import (
+    ROBOT_FINGERS, ROBOT_TCP_POS, ROBOT_TCP_QUAT, PickPlaceGains, pick_place_action, quat_yaw,
+)
 from mjx_hj.envs.objects import BLOCK_HALF
 from mjx_hj.envs.robot import SceneOptions
 
@@ -373,7 +375,8 @@ def table(env: DatasetScene, rec: dict[str, np.ndarray], length: int) -> list[li
     grasped = np.where(r["grasped_object"] >= 0, names[np.maximum(r["grasped_object"], 0)], "none")
     col = lambda x: np.asarray(x).reshape(length, -1)
     groups = [
-        ("i", np.arange(length)), ("f", robot[:, :17]), ("f", _wxyz_to_xyzw(robot[:, 17:21])), ("f", robot[:, 21:23]),
+        ("i", np.arange(length)), ("f", robot[:, :ROBOT_TCP_POS.stop]), ("f", _wxyz_to_xyzw(robot[:, ROBOT_TCP_QUAT])),
+        ("f", robot[:, ROBOT_FINGERS]),
         ("f", r["action"]), ("f", poses), ("i", r["grasped"]), ("s", grasped), ("i", r["two_finger"]),
         ("f", r["distance"]), ("i", r["contact"]), ("i", r["contact_held"]), ("i", r["contact_pushed"]),
         ("f", r["tilt"]), ("i", r["toppled"]), ("i", r["displaced"]), ("f", r["h"]), ("i", r["success"] > 0.5),
@@ -442,12 +445,12 @@ def diagnostic_captions(object_names: tuple[str, ...], obstacle_names: tuple[str
 
 
 def start_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index: int, result: dict[str, Any],
-                     views: "ViewPool | None") -> tuple[list[int], dict[str, tuple[Path, Path, dict[str, Any]]]]:
+                     views: "ViewPool | None") -> tuple[list[int], tuple[Path, Path, dict[str, Any]]]:
     """Write trajectory ``index`` (host arrays of one batch member) into its temporary directory:
     its CSV here, its videos by ``views`` (None: no cameras), whose workers render and encode
     them while the build goes on (:meth:`ViewPool.submit_videos`). Returns the indices of the
-    trajectories whose videos are now done (this one's at once without cameras) and, for this
-    one, what :func:`finish_trajectory` needs."""
+    trajectories whose videos are now done (this one's at once without cameras) and this one's
+    pending part, which :func:`finish_trajectory` completes."""
     length = int(result["length"])
     rec = {k: np.asarray(v) for k, v in result["records"].items()}
     rows = table(env, rec, length)
@@ -499,7 +502,7 @@ def start_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
     _write_text(tmp / "data.csv", buf.getvalue())
     pending = (tmp, final, meta)
     if not config.cameras:
-        return [index], {"pending": pending}
+        return [index], pending
     states = types.SimpleNamespace(
         qpos=rec["qpos"][:length], qvel=rec["qvel"][:length],
         mocap_pos=np.broadcast_to(np.asarray(result["mocap_pos"]), (length, *np.shape(result["mocap_pos"]))),
@@ -511,7 +514,7 @@ def start_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
         diagnostic = [tmp / "videos" / f"{cam}{DIAGNOSTIC_SUFFIX}.mp4" for cam in config.cameras]
         captions = diagnostic_captions(env.object_names, env.obstacle_names, rec, length, designated)
     done = views.submit_videos(states, paths, config.fps, diagnostic, captions, tag=index)
-    return done, {"pending": pending}
+    return done, pending
 
 
 def finish_trajectory(pending: tuple[Path, Path, dict[str, Any]]) -> dict[str, Any]:
@@ -535,8 +538,7 @@ class TrajectoryWriter:
 
     def write(self, index: int, result: dict[str, Any]) -> int:
         """Start trajectory ``index``; returns how many trajectories are now complete."""
-        done, started = start_trajectory(self.out, self.config, self.env, index, result, self.views)
-        self.pending[index] = started["pending"]
+        done, self.pending[index] = start_trajectory(self.out, self.config, self.env, index, result, self.views)
         return self._finish(done)
 
     def drain(self) -> int:
@@ -640,7 +642,9 @@ def build(config: DatasetConfig, out: str | os.PathLike,
         writer = TrajectoryWriter(out, config, env, views)
         loop(config, out, env, writer, tally)
         started = time.perf_counter()
-        tally.finished(writer.drain(), started, steady=True)  # the last videos, never the compile
+        drained = writer.drain()
+        if drained:  # the last videos, never the compile
+            tally.finished(drained, started, steady=True)
     finally:
         if views is not None:
             views.close()

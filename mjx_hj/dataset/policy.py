@@ -32,7 +32,7 @@ import optax
 import orbax.checkpoint as ocp
 
 from mjx_hj import outputs, validation
-from mjx_hj.envs.manipulation import quat_yaw
+from mjx_hj.envs.manipulation import ROBOT_FINGERS, ROBOT_TCP_POS, ROBOT_TCP_QUAT, quat_yaw
 from mjx_hj.envs.objects import BLOCK_HALF
 from mjx_hj.errors import drop_failed_reads, one_line, storage_error
 from mjx_hj.networks import MLP
@@ -64,7 +64,7 @@ def features(robot: jax.Array, poses: jax.Array, held: jax.Array) -> jax.Array:
 
     TCP position (3), TCP orientation (6), fingers (2), held (1), block position (3), block
     minus TCP (3), block yaw as cos and sin (2), place point minus TCP (3), minus block (3)."""
-    tcp, tcp_quat, fingers = robot[..., 14:17], robot[..., 17:21], robot[..., 21:23]
+    tcp, tcp_quat, fingers = robot[..., ROBOT_TCP_POS], robot[..., ROBOT_TCP_QUAT], robot[..., ROBOT_FINGERS]
     block = poses[..., BLOCK_ROW, :3]
     yaw = jnp.vectorize(quat_yaw, signature="(4)->()")(poses[..., BLOCK_ROW, 3:7])
     goal = poses[..., GOAL_ROW, :3]

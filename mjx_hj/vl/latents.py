@@ -146,12 +146,12 @@ def normalised_robot_state(env: Any, obs: np.ndarray) -> np.ndarray:
     (:func:`mjx_hj.envs.views.tcp_workspace`), the unit quaternion as it is, each finger by
     [0, FINGER_OPEN]; then clipped to [-1, 1]. Non-finite entries stay non-finite (the
     encoder makes NaN latents of them, which filters treat as unsafe)."""
-    from mjx_hj.envs.manipulation import ROBOT_STATE_SIZE
+    from mjx_hj.envs import manipulation as m
     from mjx_hj.envs.robot import FINGER_OPEN
     from mjx_hj.envs.views import tcp_workspace
 
     obs = np.asarray(obs, np.float32)
-    state = obs[:, :ROBOT_STATE_SIZE]
+    state = obs[:, :m.ROBOT_STATE_SIZE]
     low, high = np.asarray(env.scene.arm_ranges, np.float32).T
     box = tcp_workspace(env)
 
@@ -159,11 +159,11 @@ def normalised_robot_state(env: Any, obs: np.ndarray) -> np.ndarray:
         return 2.0 * (x - lo) / (hi - lo) - 1.0
 
     parts = [
-        unit(state[:, 0:7], low, high),
-        state[:, 7:14] / np.asarray(PANDA_JOINT_SPEED, np.float32),
-        unit(state[:, 14:17], box.low.astype(np.float32), box.high.astype(np.float32)),
-        state[:, 17:21],
-        unit(state[:, 21:23], 0.0, FINGER_OPEN),
+        unit(state[:, m.ROBOT_JOINTS], low, high),
+        state[:, m.ROBOT_JOINT_SPEEDS] / np.asarray(PANDA_JOINT_SPEED, np.float32),
+        unit(state[:, m.ROBOT_TCP_POS], box.low.astype(np.float32), box.high.astype(np.float32)),
+        state[:, m.ROBOT_TCP_QUAT],
+        unit(state[:, m.ROBOT_FINGERS], 0.0, FINGER_OPEN),
     ]
     with np.errstate(invalid="ignore"):
         return np.clip(np.concatenate(parts, axis=1), -1.0, 1.0).astype(np.float32)
