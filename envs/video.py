@@ -172,8 +172,8 @@ def overlay_text(
     """
     frames = np.asarray(frames)
     views = frames.ndim == 5
-    stack = frames if views else _check_frames(frames)[:, None]
-    _check_frames(stack[:, 0])
+    _check_frames(frames[:, 0] if views else frames)
+    stack = frames if views else frames[:, None]
     count, _, height, width, _ = stack.shape
     lines = _per_frame(lines_per_frame, count)
     flags = np.zeros(count, bool) if intervened is None else np.asarray(intervened, bool)

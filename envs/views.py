@@ -323,18 +323,14 @@ def _worker_main(fd: int) -> None:
             if message[0] == "stop":
                 return
             if message[0] == "videos":
-                _, tag, fields, paths, fps, diagnostic_paths, captions = message
+                _, fields, paths, fps, diagnostic_paths, captions = message
                 try:
-                    from mjx_hj.envs.video import write_camera_videos
-
-                    start = time.perf_counter()
-                    frames = renderer.render_fields(model, fields, cameras, height, width)
-                    seconds = {"render_s": time.perf_counter() - start,
-                               **write_camera_videos(frames, paths, fps, diagnostic_paths, captions)}
+                    seconds = _write_videos(renderer, model, fields, cameras, height, width, paths, fps,
+                                            diagnostic_paths, captions)
                 except Exception as err:  # noqa: BLE001
                     conn.send(("error", _describe(err)))
                     return
-                conn.send(("done", (tag, seconds)))
+                conn.send(("done", seconds))
                 continue
             _, name, capacity, start, fields = message
             try:
@@ -354,6 +350,19 @@ def _worker_main(fd: int) -> None:
         for buffer in buffers.values():
             buffer.close()
         conn.close()
+
+
+def _write_videos(renderer: render.StateRenderer, model: mujoco.MjModel, fields: dict[str, np.ndarray],
+                  cameras: tuple[int, ...], height: int, width: int, paths: list[str], fps: float,
+                  diagnostic_paths: list[str] | None, captions: Any) -> dict[str, float]:
+    """One video job, in a worker or in the pool's own process: render the states' views, then
+    ``video.write_camera_videos``; returns its seconds (render_s, draw_s, encode_s)."""
+    from mjx_hj.envs.video import write_camera_videos
+
+    start = time.perf_counter()
+    frames = renderer.render_fields(model, fields, cameras, height, width)
+    return {"render_s": time.perf_counter() - start,
+            **write_camera_videos(frames, paths, fps, diagnostic_paths, captions)}
 
 
 def buffer_states(frame_bytes: int) -> int:
@@ -650,19 +659,15 @@ class ViewPool:
                              f"cameras {list(self.camera_names)}")
         diagnostic = None if diagnostic_paths is None else [os.fspath(p) for p in diagnostic_paths]
         if self._local is not None:
-            from mjx_hj.envs.video import write_camera_videos
-
-            start = time.perf_counter()
-            frames = self._local.render_fields(self.model, fields, self.cameras, self.height, self.width)
-            self._add_seconds({"render_s": time.perf_counter() - start,
-                               **write_camera_videos(frames, paths, fps, diagnostic, captions)})
+            self._add_seconds(_write_videos(self._local, self.model, fields, self.cameras, self.height,
+                                            self.width, paths, fps, diagnostic, captions))
             self._videos_done.append(tag)
             return self.finished_videos()
         try:
             if len(self._video_jobs) == self.workers:
                 self._collect_videos(wait_for=1)
             index = next(i for i in range(self.workers) if i not in self._video_jobs)
-            self._send(index, ("videos", tag, fields, paths, float(fps), diagnostic, captions))
+            self._send(index, ("videos", fields, paths, float(fps), diagnostic, captions))
             self._video_jobs[index] = tag
         except BaseException:
             self.close()
@@ -698,8 +703,7 @@ class ViewPool:
                     kind_name, message, trace = payload
                     raise ViewWorkerError(f"view worker {index} failed on video job {tag!r}: "
                                           f"{kind_name}: {message}\n{trace}")
-                tag, seconds = payload
-                self._add_seconds(seconds)
+                self._add_seconds(payload)
                 self._videos_done.append(tag)
                 got += 1
 

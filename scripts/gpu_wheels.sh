@@ -23,13 +23,14 @@ python3 -m pip download -q --no-deps $plat -d .whl $(python3 scripts/gpu_wheels_
 python3 - .whl/mujoco_mjx-*.whl .whl/imageio_ffmpeg-*.whl <<'PY'
 import lzma, os, sys, zipfile
 # Drop MJX's test data, and imageio-ffmpeg's binary (kept apart, xz-compressed).
-for wheel, dropped in ((sys.argv[1], "mujoco/mjx/test_data/"), (sys.argv[2], "imageio_ffmpeg/binaries/ffmpeg-")):
+for wheel, dropped, kept_as in ((sys.argv[1], "mujoco/mjx/test_data/", None),
+                                (sys.argv[2], "imageio_ffmpeg/binaries/ffmpeg-", ".whl/ffmpeg.xz")):
     with zipfile.ZipFile(wheel) as src, zipfile.ZipFile(wheel + ".tmp", "w", zipfile.ZIP_DEFLATED) as out:
         for item in src.infolist():
             data = src.read(item)
             if item.filename.startswith(dropped):
-                if "ffmpeg" in dropped:
-                    with lzma.open(".whl/ffmpeg.xz", "wb", preset=9) as binary:
+                if kept_as:
+                    with lzma.open(kept_as, "wb", preset=9) as binary:
                         binary.write(data)
                 continue
             if item.filename.endswith(".dist-info/RECORD"):

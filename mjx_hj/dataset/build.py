@@ -492,8 +492,6 @@ def start_trajectory(out: Path, config: DatasetConfig, env: DatasetScene, index:
     # This build's own name: a view worker of a killed build may still be finishing a video in
     # the old one (build() removes those).
     tmp = out / TRAJ_DIR / f"{TMP_PREFIX}{os.getpid()}-{traj_name(index)}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
@@ -529,8 +527,8 @@ def finish_trajectory(pending: tuple[Path, Path, dict[str, Any]]) -> dict[str, A
 
 class TrajectoryWriter:
     """Writes a build's trajectories, their videos in the view pool's workers: the physics
-    steps on while earlier trajectories render and encode (the GPU build's bottleneck is the
-    host's rendering and encoding). A trajectory counts once its directory is complete."""
+    steps on while earlier trajectories render and encode. A trajectory counts once its
+    directory is complete."""
 
     def __init__(self, out: Path, config: DatasetConfig, env: DatasetScene, views: "ViewPool | None"):
         self.out, self.config, self.env, self.views = out, config, env, views
@@ -635,8 +633,7 @@ def build(config: DatasetConfig, out: str | os.PathLike,
 
         # the videos keep the model's anti-aliasing (multisamples None), as render_rollout's do
         views = ViewPool(env.mj_model, config.cameras, config.size, config.size, workers=workers, multisamples=None)
-    tally = _Tally(config, progress)
-    tally.views = views
+    tally = _Tally(config, progress, views)
     try:
         loop = _build_refill if config.rollout == "refill" else _build_chunked
         writer = TrajectoryWriter(out, config, env, views)
@@ -657,11 +654,12 @@ def build(config: DatasetConfig, out: str | os.PathLike,
 class _Tally:
     """A build's counts and clocks, and its progress callback, for either rollout."""
 
-    def __init__(self, config: DatasetConfig, progress: Callable[[dict[str, Any]], None] | None):
+    def __init__(self, config: DatasetConfig, progress: Callable[[dict[str, Any]], None] | None,
+                 views: "ViewPool | None" = None):
         self.config, self.progress = config, progress
+        self.views = views  # whose video_seconds the report carries
         self.built = self.skipped = self.steady_built = self.lane_iterations = self.active_iterations = 0
         self.busy = self.compile_s = self.steady_s = self.physics_s = 0.0
-        self.views: "ViewPool | None" = None  # whose video_seconds the report carries
 
     def physics(self, started: float, first: bool) -> None:
         """After a program call started at ``started`` (the first one's wall time is the
