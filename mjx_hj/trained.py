@@ -103,12 +103,15 @@ class VLSpec:
     encoder: str  # the spec make_encoder was given: "default", "gt", "hf:<dir>"
     encoder_id: str  # Encoder.encoder_id
     encoder_weights_hash: str  # Encoder.weights_hash
-    pooling: str  # mjx_hj.vl.pooling.POOLINGS: "mean" (z = masked mean) or "attention" (tokens in)
+    pooling: str  # mjx_hj.vl.pooling.POOLINGS: "mean" (z = masked mean), "modality" (a mean per segment) or "attention" (tokens in)
     image_size: int  # views rendered square at this size
     multisamples: int  # the views' MSAA samples (0: off)
     views: tuple[str, ...]  # cameras, in encoder order (envs.render.FILTER_VIEWS)
     token_dim: int  # D
     num_tokens: int  # T for len(views) views
+    # modality pooling only: the encoder's token count per modality (Encoder.token_segments),
+    # summing to num_tokens; () for the other poolings (so older records read the same)
+    segments: tuple[int, ...] = ()
 
     def __post_init__(self):
         for name in ("encoder", "encoder_id", "encoder_weights_hash", "pooling"):
@@ -122,6 +125,19 @@ class VLSpec:
             object.__setattr__(self, name, _count(f"vl.{name}", getattr(self, name), 1))
         object.__setattr__(self, "multisamples", _count("vl.multisamples", self.multisamples, 0))
         object.__setattr__(self, "views", _strings("vl.views", self.views))
+        if isinstance(self.segments, (str, bytes)) or not isinstance(self.segments, (list, tuple)):
+            raise ValueError(f"vl.segments={self.segments!r} must be a list of token counts")
+        object.__setattr__(self, "segments", tuple(_count("vl.segments", c, 1) for c in self.segments))
+        if (self.pooling == "modality") != bool(self.segments):
+            raise ValueError(f"vl.segments={list(self.segments)} with pooling {self.pooling!r}: modality pooling "
+                             "(and only it) records the encoder's token count per modality")
+        if self.segments and sum(self.segments) != self.num_tokens:
+            raise ValueError(f"vl.segments={list(self.segments)} must sum to vl.num_tokens={self.num_tokens}")
+
+    @property
+    def pooled_width(self) -> int:
+        """The width of a pooled ``z`` (``obs_size`` of the filter): D, or S * D for modality pooling."""
+        return self.token_dim * max(1, len(self.segments))
 
     def differences(self, other: "VLSpec") -> list[str]:
         """Fields where ``other`` (e.g. the encoder at hand) differs from this record."""
@@ -171,9 +187,9 @@ class FilterSpec:
         if (self.obs_mode == "vl") != (self.vl is not None):
             raise ValueError(f"obs_mode {self.obs_mode!r} with vl={self.vl!r}: a VL filter (and only a VL "
                              "filter) records its encoder, pooling and views in 'vl'")
-        if self.vl is not None and self.obs_size != self.vl.token_dim:
-            raise ValueError(f"obs_size={self.obs_size} of a VL filter must be its latents' width "
-                             f"vl.token_dim={self.vl.token_dim}")
+        if self.vl is not None and self.obs_size != self.vl.pooled_width:
+            raise ValueError(f"obs_size={self.obs_size} of a VL filter must be its pooled latents' width "
+                             f"{self.vl.pooled_width} (vl.token_dim={self.vl.token_dim}, {self.vl.pooling} pooling)")
         if self.kind not in FILTER_KINDS:
             raise ValueError(f"kind {self.kind!r} is not one of {list(FILTER_KINDS)}")
         if self.storage_dtype not in STORAGE_DTYPES:
@@ -218,7 +234,7 @@ class FilterSpec:
     def input_shape(self) -> tuple[int, ...]:
         """The shape of one input ``z`` (no batch dims): ``(obs_size,)``, or for attention pooling
         :func:`mjx_hj.vl.pooling.filter_input`'s ``(num_tokens, token_dim + 1)`` (``obs_size`` is
-        then the pooled width, ``token_dim``)."""
+        then the attention's output width, ``token_dim``)."""
         if self.network_pooling == "attention":
             return (self.vl.num_tokens, self.vl.token_dim + 1)
         return (self.obs_size,)

@@ -6,7 +6,8 @@
 #          (session 18: 300 s plus the 104 s compile left no time for the sweep's own
 #          evaluation inside 500 s; the filters came back and were evaluated on the CPU),
 #          each variant deployed on the 50 fixed scenes (Sampling);
-#   vl [TASK]: the VL pipeline of TASK (default safe_grab; issue 13) on 100k spread latents
+#   vl [TASK] [POOLING]: the VL pipeline of TASK (default safe_grab; issue 13) with POOLING (mean,
+#          the default, or modality: a mean per modality) on 100k spread latents
 #          (131,072: whole shards), 20 epochs of 1000 gradient steps, main and probe evaluation
 #          (session 18, Safe Grab on an H200: latents 204 s, training ~20 s, main evaluation
 #          135 s; the probe did not fit in the call and ran on the CPU);
@@ -20,12 +21,12 @@
 #          physics steps; first the six views' render rate with and without the videos' 4x
 #          multisampling. Session 19 (H100, 64 lanes, 500 asked, cut at 480 s): 0.56, then
 #          0.67 trajectories/s with captions drawn once and x264 veryfast, at a load of only
-#          6-9 on 16 cores: not the host's CPU. Its split never printed (the build was cut);
-#          now a cut build prints it (SIGTERM), and the lanes are 256 (a GPU step costs about
-#          the same at any width). Had rendering taken the workers' time, that was 17 ms a
-#          camera frame per worker, slower than Mesa's llvmpipe on our 2-core CPU (3.5 ms at
-#          224 px): the GL vendor and renderer are printed first.
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] | bench | bench_sweep | dataset [N]
+#          6-9 on 16 cores: not the host's CPU. Session 20 (H100, 256 lanes, cut at 400 s):
+#          GL on the NVIDIA driver, six views 2,287 frames/s with 4x multisampling (2,908
+#          without), 0.50 trajectories/s: physics-bound (BENCHMARKS.md); dataset_physics next.
+#   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
+#          lanes, 240 s each (compile included).
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] | bench | bench_sweep | dataset [N] | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -40,9 +41,9 @@ sweep)
   cp /tmp/sg/sweep.md /tmp/sg/sweep.json "$OUT"/ 2>/dev/null
   tar czf "$OUT/sg_sweep.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp sg ;;
 vl)
-  task=${2:-safe_grab}
-  LATENTS_EXTRA="--exploration-noise-spread 1" timeout 560 bash scripts/gpu_vl_pipeline.sh "$task" 100000 20 "/tmp/vl_$task"
-  tar czf "$OUT/vl_$task.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp "vl_$task" ;;
+  task=${2:-safe_grab}; pooling=${3:-mean}
+  POOLING=$pooling LATENTS_EXTRA="--exploration-noise-spread 1" timeout 560 bash scripts/gpu_vl_pipeline.sh "$task" 100000 20 "/tmp/vl_$task"
+  tar czf "$OUT/vl_${task}_$pooling.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp "vl_$task" ;;
 bench)
   export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
@@ -69,6 +70,16 @@ print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NV
   python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -12 "$OUT/card.md"
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null
   tar czf "$OUT/traj_000000.tgz" -C /tmp/ds/trajectories traj_000000 ;;
-*) echo "unknown mode $mode: expected sweep, vl, bench, bench_sweep or dataset" >&2; exit 2 ;;
+dataset_physics)
+  # Session 20 (256 lanes, six cameras): the main process spent its time stepping (315 s
+  # physics with a 138 s compile, 48 s waiting for workers) and 256 lanes gave 0.50
+  # trajectories/s against 64 lanes' 0.67: the physics alone, with no videos and so no GL
+  # context sharing the GPU, at both widths says whether the step scales badly or contends.
+  for lanes in 64 256; do
+    ( time timeout 240 python3 -P -m mjx_hj.cli dataset build --trajectories 5000 --out /tmp/ds_p$lanes \
+        --num-envs $lanes --cameras ) > "$OUT/physics_$lanes.log" 2>&1
+    grep -v "^dataset build \[" "$OUT/physics_$lanes.log"; grep "^dataset build \[" "$OUT/physics_$lanes.log" | tail -2
+  done ;;
+*) echo "unknown mode $mode: expected sweep, vl, bench, bench_sweep, dataset or dataset_physics" >&2; exit 2 ;;
 esac
 ls -la "$OUT"

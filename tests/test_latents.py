@@ -170,13 +170,14 @@ def test_hf_tokens_and_pooled(built, tmp_path):
     pytest.importorskip("transformers")
     from test_vl_encoders import build_tiny
 
-    from mjx_hj.vl import mean_pool
+    from mjx_hj.vl import mean_pool, modality_pool
 
     whole, _ = built
     model = build_tiny("siglip", str(tmp_path / "siglip"))
     one = {**SMALL, "transitions": 16, "encoder": f"hf:{model}"}
     tokens = build_latents(LatentBuildConfig(**one, pooling="tokens"), tmp_path / "tokens", workers=0)
     build_latents(LatentBuildConfig(**one, pooling="mean"), tmp_path / "pooled", workers=0)
+    modality = build_latents(LatentBuildConfig(**one, pooling="modality"), tmp_path / "modality", workers=0)
     t, p = open_latents(tmp_path / "tokens").arrays(), open_latents(tmp_path / "pooled").arrays()
     meta = tokens.metadata
     num_tokens, dim = meta["encoder"]["num_tokens"], meta["encoder"]["token_dim"]
@@ -191,12 +192,18 @@ def test_hf_tokens_and_pooled(built, tmp_path):
     np.testing.assert_array_equal(t["obs"], open_latents(whole).shard(0)["obs"])
     per = meta["bytes_per_transition"]
     assert per["tokens"] - per["pooled"] == 2 * num_tokens * dim + num_tokens - 2 * dim
+    # modality: a mean per recorded segment (image, text) of the same tokens
+    assert modality.metadata["encoder"]["segments"] == meta["encoder"]["segments"] == [["image", 32], ["text", 64]]
+    m = open_latents(tmp_path / "modality").arrays()["latent"]
+    assert m.shape == (16, 2 * dim) and modality.metadata["bytes_per_transition"]["this"] == per["pooled"] + 2 * dim
+    expected = np.asarray(modality_pool(t["latent"].astype(np.float32), t["latent_mask"], [32, 64]))
+    np.testing.assert_allclose(m.astype(np.float32), expected, atol=2e-2, rtol=1e-2)
     assert meta["encoder"]["weights_hash"] != "none" and meta["encoder"]["encoder_id"] == "hf:siglip:siglip"
     assert meta["robot_state"].startswith("obs[:23]")
 
 
 @pytest.mark.parametrize("option, message", [
-    (["--pooling", "attention"], "pooling='attention' is not one of ['mean', 'tokens']"),
+    (["--pooling", "attention"], "pooling='attention' is not one of ['mean', 'modality', 'tokens']"),
     (["--task", "nowhere"], "unknown task 'nowhere'"),
     (["--transitions", "0"], "transitions=0 is outside"),
 ])
@@ -216,7 +223,7 @@ def test_cli_builds_and_resumes(built, tmp_path, capsys):
     printed = capsys.readouterr().out.strip().splitlines()
     assert printed[0].startswith("started in ") and printed[1].startswith("shard 1/1: 16 transitions")
     assert "physics" in printed[-1] and "render" in printed[-1] and "encode" in printed[-1]
-    assert "bytes/transition 280 (mean; pooled 280, tokens 281)" in printed[-1]
+    assert "bytes/transition 280 (mean; mean 280, modality 280, tokens 281)" in printed[-1]
     assert npy_files(out)[f"{shard_name(0)}/obs.npy"] == npy_files(whole)[f"{shard_name(0)}/obs.npy"]
     assert main(args) == 0
     assert "(1 kept from before)" in capsys.readouterr().out

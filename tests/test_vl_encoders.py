@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from mjx_hj.vl import POOLINGS, AttentionPooling, TokenLatents, make_encoder, make_pooling, mean_pool
+from mjx_hj.vl.pooling import filter_input
 from mjx_hj.vl.encoders import ENCODER_SPECS, build_prompt, directory_hash, discretize_state
 
 torch = pytest.importorskip("torch")
@@ -386,7 +387,36 @@ def test_attention_pooling_masks_padding_and_trains():
 
 
 def test_pooling_names():
-    assert POOLINGS == ("mean", "attention")
+    assert POOLINGS == ("mean", "attention", "modality")
     assert make_pooling("mean").apply({}, np.ones((1, 2, 3), np.float32), np.ones((1, 2), bool)).shape == (1, 3)
-    with pytest.raises(ValueError, match="pooling='max' is not one of mean, attention"):
+    with pytest.raises(ValueError, match="pooling='max' is not one of mean, attention, modality"):
         make_pooling("max")
+    with pytest.raises(ValueError, match="modality pooling needs the encoder's token segments"):
+        make_pooling("modality")
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+def test_modality_pooling_is_a_mean_per_segment_that_recovers_the_mean(encoders, arch):
+    enc = encoders[arch]
+    views, texts, state = _inputs()
+    out = enc.encode(views, texts, state)
+    segments = enc.token_segments(views.shape[1])
+    assert [name for name, _ in segments] == ["image", "text"] and sum(c for _, c in segments) == out.tokens.shape[1]
+    counts = [c for _, c in segments]
+    z = np.asarray(make_pooling("modality", segments=counts).apply({}, out.tokens, out.mask))
+    assert z.shape == (B, len(segments) * enc.token_dim)
+    np.testing.assert_allclose(z, filter_input(out.tokens, out.mask, "modality", counts), rtol=1e-6)
+    start = 0
+    for k, count in enumerate(counts):  # each segment's own masked mean, by hand
+        part, keep = out.tokens[:, start:start + count], out.mask[:, start:start + count]
+        by_hand = np.stack([part[b][keep[b]].mean(axis=0) for b in range(B)])
+        np.testing.assert_allclose(z[:, k * enc.token_dim:(k + 1) * enc.token_dim], by_hand, rtol=1e-5, atol=1e-5)
+        start += count
+    # the paper's mean is the segments' means weighted by their real token counts
+    real = np.stack([out.mask[:, a:a + c].sum(axis=1) for a, c in zip(np.cumsum([0, *counts[:-1]]), counts)], 1)
+    weighted = np.einsum("bs,bsd->bd", real, z.reshape(B, len(counts), -1)) / real.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(weighted, np.asarray(mean_pool(out.tokens, out.mask)), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="must be positive token counts summing to T"):
+        filter_input(out.tokens, out.mask, "modality", [counts[0], counts[1] - 1])
+    with pytest.raises(ValueError, match="modality pooling needs the encoder's token segments"):
+        filter_input(out.tokens, out.mask, "modality")

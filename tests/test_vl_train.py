@@ -137,7 +137,10 @@ def test_cli_errors_are_one_clear_line(latents, tmp_path, capsys):
         (["--latents", str(latents / "tokens"), "--encoder", "default"],
          "--encoder 'default' differs from the encoder 'gt'"),
         (["--latents", str(latents / "mean"), "--pooling", "attention"], "build with `mjx-hj latents --pooling tokens`"),
-        (["--latents", str(latents / "tokens"), "--pooling", "max"], "--pooling 'max' is not one of ['mean', 'attention']"),
+        (["--latents", str(latents / "tokens"), "--pooling", "max"],
+         "--pooling 'max' is not one of ['mean', 'attention', 'modality']"),
+        (["--latents", str(latents / "mean"), "--pooling", "modality"],
+         "is trained on modality or tokens latents, but"),
         ([], "--obs vl needs --latents DIR"),
     ]
     for extra, message in cases:
@@ -171,6 +174,25 @@ def test_attention_pooled_filter_trains_and_round_trips(latents, env, tmp_path, 
     # the runtime filter's calls: one state, and candidates against one state
     z = jnp.asarray(table.z[0], jnp.float32)
     assert loaded.q(z, jnp.zeros(7)).shape == () and loaded.sample_actions(z, jax.random.key(0), 5).shape == (5, 7)
+
+
+def test_modality_pooled_filter_records_its_segments_and_round_trips(latents, env, tmp_path):
+    """On the gt encoder's one token, a mean per modality is the mean: the same z, a filter
+    whose spec records the segment and refuses the mean-pooled observer."""
+    from mjx_hj.vl.observe import VLObserver
+
+    source = OfflineSource(str(latents / "tokens"), pooling="modality")
+    table = load_table(source, env, "safe_grab")
+    np.testing.assert_array_equal(table.z, table.obs)
+    assert table.vl.segments == (1,) and table.vl.pooled_width == env.observation_size
+    train_offline(env, config(epochs=2), source, out_dir=tmp_path / "modality", progress=False)
+    loaded = load(tmp_path / "modality" / "filter", obs_mode="vl")
+    assert loaded.spec.vl.pooling == "modality" and loaded.spec.vl.segments == (1,)
+    with VLObserver.for_filter(env, loaded) as observer:
+        assert observer.pooling == "modality" and observer.vl_spec() == loaded.spec.vl
+    mean_pooled = VLObserver(env, "gt", "mean", 32).vl_spec()
+    with pytest.raises(ValueError, match="pooling: filter 'modality', given 'mean'"):
+        check_encoder(loaded.spec, mean_pooled)
 
 
 def test_single_filters_train_on_their_own_constraint(latents, env, tmp_path):

@@ -281,8 +281,9 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
                                  "pooled (an offline set and rounds built with --behaviour-filter)")
             vl.add_argument("--encoder", default=None, metavar="SPEC",
                             help="the encoder the latents must come from (default: whichever built them)")
-            vl.add_argument("--pooling", default=None, metavar="mean|attention",
-                            help="the filter's pooling (default mean; attention needs token latents)")
+            vl.add_argument("--pooling", default=None, metavar="mean|modality|attention",
+                            help="the filter's pooling (default mean; modality: a mean per modality, on "
+                                 "modality or token latents; attention needs token latents)")
             vl.add_argument("--distill-from", default=None, metavar="FILTER",
                             help="distil this GT General filter instead of SAC-HJ (a baseline)")
             parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",

@@ -10,8 +10,9 @@ steps, only gradient steps. Each row ``t`` of the dataset gives one transition
 
 (``nominal`` only where the env has pass-through entries, ``Env.filter_passthrough``), where
 ``z`` is the filter input :func:`mjx_hj.vl.pooling.filter_input` (mean: the pooled latent as
-cached, ``[D]``; attention: the tokens with the mask as last channel, ``[T, D + 1]``, pooled by
-each network's own learned :class:`~mjx_hj.vl.pooling.AttentionPooling`).
+cached, ``[D]``; modality: a mean per modality as cached, ``[S * D]``; attention: the tokens
+with the mask as last channel, ``[T, D + 1]``, pooled by each network's own learned
+:class:`~mjx_hj.vl.pooling.AttentionPooling`).
 
 *Excluded rows.* A row whose episode did not end (``terminal == 0``) but has no successor in the
 dataset (``next_index < 0``: a time-limit end, or the last step of a build segment) cannot
@@ -31,7 +32,8 @@ epochs, checkpoints and logs, with the update regressing a GT teacher filter ins
 target.
 
 The saved filter is a :class:`~mjx_hj.trained.TrainedFilter` with ``obs_mode="vl"`` and a
-:class:`~mjx_hj.trained.VLSpec` taken from the latents' metadata (``obs_size`` = D).
+:class:`~mjx_hj.trained.VLSpec` taken from the latents' metadata (``obs_size`` = D, or S * D for
+modality pooling's S segments).
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ from mjx_hj.train.sac_hj import Transition, TrainingState, init_training_state, 
 from mjx_hj.trained import FilterSpec, TrainedFilter, VLSpec
 
 # Filter pooling -> the latent poolings (latents.json "pooling") it can be trained on.
-LATENTS_FOR = {"mean": ("mean", "tokens"), "attention": ("tokens",)}
+LATENTS_FOR = {"mean": ("mean", "tokens"), "modality": ("modality", "tokens"), "attention": ("tokens",)}
 CHUNK = 4096  # rows per filter_input call while loading token latents
 
 
@@ -150,7 +152,17 @@ def vl_spec(metadata: dict[str, Any], pooling: str) -> VLSpec:
         encoder=encoder["spec"], encoder_id=encoder["encoder_id"], encoder_weights_hash=encoder["weights_hash"],
         pooling=pooling, image_size=int(render["size"][0]), multisamples=int(render["multisamples"]),
         views=tuple(render["cameras"]), token_dim=int(encoder["token_dim"]), num_tokens=int(encoder["num_tokens"]),
+        segments=latent_segments(metadata) if pooling == "modality" else (),
     )
+
+
+def latent_segments(metadata: dict[str, Any]) -> tuple[int, ...]:
+    """The encoder's token count per modality recorded by a latent build (modality pooling's)."""
+    recorded = metadata["encoder"].get("segments")
+    if not recorded:
+        raise ValueError(f"latents at {metadata.get('_directory', '?')} record no token segments (built before "
+                         "modality pooling): rebuild them with `mjx-hj latents --pooling modality`")
+    return tuple(int(count) for _, count in recorded)
 
 
 def check_source(source: OfflineSource, task: str) -> list[dict[str, Any]]:
@@ -186,8 +198,10 @@ def _check_directory(directory: Path, source: OfflineSource, task: str) -> dict[
         raise ValueError(f"--encoder {source.encoder!r} differs from the encoder {built!r} "
                          f"({metadata['encoder']['encoder_id']}) the latents at {directory} were built with")
     if metadata["pooling"] not in LATENTS_FOR[source.pooling]:
-        raise ValueError(f"--pooling {source.pooling} needs token latents, but {directory} holds "
-                         f"{metadata['pooling']}-pooled ones: build with `mjx-hj latents --pooling tokens`")
+        accepted = " or ".join(LATENTS_FOR[source.pooling])
+        raise ValueError(f"--pooling {source.pooling} is trained on {accepted} latents, but {directory} holds "
+                         f"{metadata['pooling']} ones: build with `mjx-hj latents --pooling "
+                         f"{LATENTS_FOR[source.pooling][0]}`")
     if not metadata["shards"]:
         raise ValueError(f"--latents {directory} holds no finished shard yet")
     return metadata
@@ -197,16 +211,18 @@ def _finite_rows(x: np.ndarray) -> np.ndarray:
     return np.all(np.isfinite(x.reshape(len(x), -1)), axis=1)
 
 
-def filter_inputs(arrays: dict[str, np.ndarray], pooling: str) -> np.ndarray:
+def filter_inputs(arrays: dict[str, np.ndarray], pooling: str, segments: tuple[int, ...] = ()) -> np.ndarray:
     """``z`` of every row (float16): pooled latents as cached, or
-    :func:`~mjx_hj.vl.pooling.filter_input` of the tokens (in chunks of :data:`CHUNK` rows)."""
+    :func:`~mjx_hj.vl.pooling.filter_input` of the tokens (in chunks of :data:`CHUNK` rows;
+    ``segments``: modality pooling's token counts)."""
     from mjx_hj.vl.pooling import filter_input
 
     latent = arrays["latent"]
     if "latent_mask" not in arrays:  # pooled latents: z as cached
         return np.asarray(latent, np.float16)
     mask = arrays["latent_mask"]
-    parts = [filter_input(latent[i:i + CHUNK].astype(np.float32), mask[i:i + CHUNK], pooling).astype(np.float16)
+    parts = [filter_input(latent[i:i + CHUNK].astype(np.float32), mask[i:i + CHUNK], pooling,
+                          segments).astype(np.float16)
              for i in range(0, len(latent), CHUNK)]
     return np.concatenate(parts)
 
@@ -217,6 +233,7 @@ def load_table(source: OfflineSource, env: Env, task: str) -> LatentTable:
     from mjx_hj.vl.latents import concatenate_rows, open_latents
 
     metadata = check_source(source, task)
+    segments = vl_spec(metadata[0], source.pooling).segments
     parts = []
     for directory in source.latents:
         part = open_latents(directory).arrays()
@@ -224,7 +241,7 @@ def load_table(source: OfflineSource, env: Env, task: str) -> LatentTable:
             raise ValueError(f"latents at {directory}: obs {part['obs'].shape[1]} / action "
                              f"{part['action'].shape[1]} entries, {env.name} has {env.observation_size} / "
                              f"{env.action_size}")
-        parts.append((part, filter_inputs(part, source.pooling)))
+        parts.append((part, filter_inputs(part, source.pooling, segments)))
     if len(parts) == 1:
         arrays = parts[0][0]
     else:  # the latents themselves are already in z
@@ -547,7 +564,7 @@ def train_offline(
             "path": os.path.abspath(source.distill_from), "params_sha256": teacher.spec.params_sha256}}),
     }}, indent=1, sort_keys=True)
     trained = loop.trained_filter(env, result, member=0 if config.filter_kind == "general" else None,
-                                  spec={"obs_size": table.vl.token_dim, "vl": table.vl, "config_json": config_json})
+                                  spec={"obs_size": table.vl.pooled_width, "vl": table.vl, "config_json": config_json})
     if out_dir is not None and lead:
         trained.save(os.path.join(os.fspath(out_dir), "filter"))
     return trained

@@ -25,7 +25,7 @@ def register(commands: Any, bench: Any) -> None:
     p = commands.add_parser("latents", help="collect, render and encode transitions into float16 latent shards")
     p.add_argument("--task", default=defaults.task, help="a Panda task (safe_grab, safe_wipe, stack_blocks_3, stack_blocks_4)")
     p.add_argument("--encoder", default=defaults.encoder, help="encoder spec: gt, hf:<local directory>, default")
-    p.add_argument("--pooling", default=defaults.pooling, help=f"one of {', '.join(lib.LATENT_POOLINGS)} (tokens: for attention pooling)")
+    p.add_argument("--pooling", default=defaults.pooling, help=f"one of {', '.join(lib.LATENT_POOLINGS)} (modality: a mean per modality; tokens: for attention pooling)")
     p.add_argument("--transitions", type=int, default=defaults.transitions, help="transitions to collect (rounded up to whole shards)")
     p.add_argument("--out", required=True, help="dataset directory (an existing one is resumed)")
     p.add_argument("--shard-size", type=int, default=defaults.shard_size, help="transitions per shard (a multiple of num-envs x steps)")
@@ -96,6 +96,6 @@ def run(args: argparse.Namespace) -> int:
     print(f"latents {out}: {report.metadata['transitions_written']} transitions in "
           f"{len(report.shards)} shards ({skipped} kept from before); built {built} at {rate} "
           f"(startup and compile {report.startup_s:.1f} s); {_split(*t.values())}; bytes/transition "
-          f"{per['this']} ({config.pooling}; pooled {per['pooled']}, tokens {per['tokens']})",
+          f"{per['this']} ({config.pooling}; mean {per['pooled']}, modality {per['modality']}, tokens {per['tokens']})",
           file=sys.stdout, flush=True)
     return 0

@@ -312,6 +312,9 @@ class DefaultEncoder(Encoder):
     def num_tokens(self, num_views: int) -> int:
         return num_views * GRID * GRID + MAX_TEXT_TOKENS + 1
 
+    def token_segments(self, num_views: int) -> tuple[tuple[str, int], ...]:
+        return (("image", num_views * GRID * GRID), ("text", MAX_TEXT_TOKENS), ("robot_state", 1))
+
     # -- pieces, also used by the probes and the behaviour test -----------------------------
     def image_tokens(self, views: np.ndarray) -> np.ndarray:
         """float32 [N, V*64, D] spatial tokens of uint8 views [N, V, H, W, 3]."""

@@ -231,6 +231,11 @@ class Encoder(abc.ABC):
     def num_tokens(self, num_views: int) -> int:
         """T for a batch of ``num_views`` views per sample (fixed: text is padded)."""
 
+    @abc.abstractmethod
+    def token_segments(self, num_views: int) -> tuple[tuple[str, int], ...]:
+        """The token sequence's modalities in order, as (name, token count) pairs summing to
+        ``num_tokens(num_views)`` (what ``modality`` pooling averages over separately)."""
+
     def encode(self, views: Any, texts: Any, robot_state: Any) -> TokenLatents:
         """Token latents for B samples (validated inputs; see the module docstring)."""
         views, texts, state = check_batch(views, texts, robot_state, needs_views=self.needs_views)
@@ -271,6 +276,9 @@ class GTEncoder(Encoder):
 
     def num_tokens(self, num_views: int) -> int:
         return 1
+
+    def token_segments(self, num_views: int) -> tuple[tuple[str, int], ...]:
+        return (("observation", 1),)
 
     def encode(self, views: Any, texts: Any, robot_state: Any) -> TokenLatents:
         views, texts, state = check_batch(views, texts, robot_state, needs_views=False)
@@ -459,6 +467,10 @@ class HFEncoder(Encoder):
 
     def num_tokens(self, num_views: int) -> int:
         return num_views * self.tokens_per_view + self.max_text_tokens
+
+    def token_segments(self, num_views: int) -> tuple[tuple[str, int], ...]:
+        # PaliGemma's prefix is one attention span, but its positions are still image then text.
+        return (("image", num_views * self.tokens_per_view), ("text", self.max_text_tokens))
 
     # -- pieces -----------------------------------------------------------------------------
     def _pixels(self, views: np.ndarray):

@@ -20,7 +20,8 @@ from mjx_hj.outputs import file_sha256
 
 FORMAT = "mjx-hj latents v1"
 METADATA = "latents.json"
-LATENT_POOLINGS = ("mean", "tokens")  # "tokens": the whole sequence, for attention pooling
+LATENT_POOLINGS = ("mean", "modality", "tokens")  # "tokens": the whole sequence, for attention pooling
+POOLED_LATENTS = ("mean", "modality")  # cached as the filter input itself (the filter's pooling)
 RECOVERIES = ("shipped", "none")  # "shipped": checkpoints/<task>/general gives the recoveries
 SHARD_FILES = "files.json"  # inside a shard: sha256 of each array file (the shard's own record)
 TMP_SUFFIX = ".tmp"
@@ -485,12 +486,14 @@ class BuildReport:
         return sum(s.rows for s in self.shards if not s.skipped)
 
 
-def _pooled_bytes(obs_size: int, action_size: int, flags: int, token_dim: int, num_tokens: int) -> dict[str, int]:
+def _pooled_bytes(obs_size: int, action_size: int, flags: int, token_dim: int, num_tokens: int,
+                  num_segments: int) -> dict[str, int]:
     """Bytes per transition of each array: float16 2 bytes an entry; next_index int64;
     token masks bool."""
     rest = 2 * (obs_size + 2 * action_size + 4 + flags) + 8  # obs, action, a_nom, h, next_h, done, truncated, flags; next_index
     return {
         "pooled": rest + 2 * token_dim,
+        "modality": rest + 2 * num_segments * token_dim,
         "tokens": rest + 2 * num_tokens * token_dim + num_tokens,  # + the bool mask
         "rest": rest,
     }
@@ -504,8 +507,9 @@ def _layout(config: LatentBuildConfig, env: Any, encoder: Any, num_views: int, f
         "done": ((), f16), "truncated": ((), f16), "flags": ((flags,), f16),
         "next_index": ((), "int64"),
     }
-    if config.pooling == "mean":
-        layout["latent"] = ((encoder.token_dim,), f16)
+    if config.pooling in POOLED_LATENTS:
+        width = len(encoder.token_segments(num_views)) if config.pooling == "modality" else 1
+        layout["latent"] = ((width * encoder.token_dim,), f16)
     else:
         layout["latent"] = ((encoder.num_tokens(num_views), encoder.token_dim), f16)
         layout["latent_mask"] = ((encoder.num_tokens(num_views),), "bool")
@@ -607,7 +611,7 @@ def build_latents(
         flags = len(behaviour.flag_names)
         layout = _layout(config, env, encoder, num_views, flags)
         # The deployed filter's observer: the same encode + pool step as at deployment.
-        observer = VLObserver(env, encoder, "mean" if config.pooling == "mean" else "attention",
+        observer = VLObserver(env, encoder, config.pooling if config.pooling in POOLED_LATENTS else "attention",
                               config.image_size, config.multisamples, cameras, workers=0,
                               task=config.task, spec=config.encoder)
         recorded = {s["index"]: s for s in (existing or {}).get("shards", [])}
@@ -619,7 +623,8 @@ def build_latents(
             "task": config.task,
             "encoder": {"spec": config.encoder, "encoder_id": encoder.encoder_id,
                         "weights_hash": encoder.weights_hash, "token_dim": encoder.token_dim,
-                        "num_tokens": encoder.num_tokens(num_views), "needs_views": encoder.needs_views},
+                        "num_tokens": encoder.num_tokens(num_views), "needs_views": encoder.needs_views,
+                        "segments": [[name, count] for name, count in encoder.token_segments(num_views)]},
             "pooling": config.pooling,
             "render": {"size": list(size), "cameras": list(cameras), "multisamples": config.multisamples,
                        "gl_backend": os.environ.get("MUJOCO_GL") or "default",
@@ -646,12 +651,13 @@ def build_latents(
             "flag_names": list(behaviour.flag_names),
             "flags_of": "the row's own state s_t (state.info); done/truncated/next_h: of the step's result",
             "bytes_per_transition": _pooled_bytes(env.observation_size, env.action_size, flags,
-                                                  encoder.token_dim, encoder.num_tokens(num_views)),
+                                                  encoder.token_dim, encoder.num_tokens(num_views),
+                                                  len(encoder.token_segments(num_views))),
             "shard_size": config.shard_size,
             "shards": [],
         }
         meta["bytes_per_transition"]["this"] = meta["bytes_per_transition"][
-            "pooled" if config.pooling == "mean" else "tokens"]
+            {"mean": "pooled", "modality": "modality"}.get(config.pooling, "tokens")]
         shards: list[ShardReport] = []
         pool = ViewPool(env, cameras, *size, workers=workers, multisamples=config.multisamples)
         startup_s = time.perf_counter() - start
@@ -761,7 +767,7 @@ def _stored_latents(config: LatentBuildConfig, observer: Any, latents: Any) -> d
     """What a shard stores of token latents: pooled, the filter input itself (float16); tokens,
     with their mask (attention pooling's filter input, ``observer.filter_input``, is rebuilt from
     them when training)."""
-    if config.pooling == "mean":
+    if config.pooling in POOLED_LATENTS:
         return {"latent": observer.filter_input(latents).astype(np.float16)}
     return {"latent": latents.tokens.astype(np.float16), "latent_mask": latents.mask}
 

@@ -116,11 +116,16 @@ class VLObserver:
         texts = self._texts(obs) if self.needs_views else None
         return self.encoder.encode(views, texts, encoder_input(self.encoder, self.task_env, obs))
 
+    @property
+    def segments(self) -> tuple[int, ...]:
+        """The encoder's token count per modality for these views (``modality`` pooling's)."""
+        return tuple(count for _, count in self.encoder.token_segments(len(self.views)))
+
     def filter_input(self, latents: Any) -> np.ndarray:
         """The filter's input of token latents: :func:`mjx_hj.vl.pooling.filter_input`."""
         from mjx_hj.vl.pooling import filter_input
 
-        return np.asarray(filter_input(latents.tokens, latents.mask, self.pooling), np.float32)
+        return np.asarray(filter_input(latents.tokens, latents.mask, self.pooling, self.segments), np.float32)
 
     def __call__(self, states: Any) -> np.ndarray:
         """float32 filter input for a batch of env States (leading batch axis)."""
@@ -140,6 +145,7 @@ class VLObserver:
             encoder_weights_hash=self.encoder.weights_hash, pooling=self.pooling,
             image_size=self.image_size, multisamples=self.multisamples, views=self.views,
             token_dim=int(self.encoder.token_dim), num_tokens=int(self.encoder.num_tokens(len(self.views))),
+            segments=self.segments if self.pooling == "modality" else (),
         )
 
     @classmethod

@@ -5,6 +5,13 @@ with learned queries, trained jointly with the HJ actor and critic. Both are fla
 (``init``/``apply``; mean pooling has no parameters) so the actor and critic take
 ``pooling.apply(params, tokens, mask)`` as they take the GT observation today.
 
+``modality`` (beyond the paper) is the masked mean of each of the encoder's token segments
+(``Encoder.token_segments``: image, text, robot state), concatenated: [B, S * D]. pi0.5's VLM
+mixes text and state into every position before the paper mean-pools; an encoder without
+cross-modal layers (the default one) does not, and one mean over 128 image tokens, ~10 text
+tokens and 1 state token leaves the constraint and the robot state as a 1% shift of the image
+channels they share. Per-modality means keep each one whole, still without parameters.
+
 Masked tokens (mask False: padding) never change the output: they are zeroed before use
 and get zero weight. A row with no real token at all is a caller bug (every encoder emits
 image tokens): :func:`mean_pool` raises ValueError on it when called eagerly; under
@@ -19,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-POOLINGS = ("mean", "attention")
+POOLINGS = ("mean", "attention", "modality")
 
 
 def _check_shapes(tokens: jax.Array, mask: jax.Array) -> None:
@@ -45,12 +52,35 @@ def mean_pool(tokens: jax.Array, mask: jax.Array) -> jax.Array:
     return total / jnp.maximum(jnp.sum(weights, axis=1), 1.0)
 
 
+def modality_pool(tokens: jax.Array, mask: jax.Array, segments) -> jax.Array:
+    """:func:`mean_pool` of each segment of T (``segments``: token counts in order, summing to
+    T), concatenated -> [B, len(segments) * D]."""
+    tokens, mask = jnp.asarray(tokens), jnp.asarray(mask, dtype=bool)
+    _check_shapes(tokens, mask)
+    counts = [int(c) for c in segments]
+    if not counts or min(counts) < 1 or sum(counts) != tokens.shape[1]:
+        raise ValueError(f"segments {counts} must be positive token counts summing to T={tokens.shape[1]}")
+    bounds = np.cumsum([0, *counts])
+    return jnp.concatenate([mean_pool(tokens[:, a:b], mask[:, a:b]) for a, b in zip(bounds[:-1], bounds[1:])],
+                           axis=1)
+
+
 class MeanPooling(nn.Module):
     """:func:`mean_pool` as a (parameter-free) flax module: [B, T, D] -> [B, D]."""
 
     @nn.compact
     def __call__(self, tokens: jax.Array, mask: jax.Array) -> jax.Array:
         return mean_pool(tokens, mask)
+
+
+class ModalityPooling(nn.Module):
+    """:func:`modality_pool` as a (parameter-free) flax module: [B, T, D] -> [B, S * D]."""
+
+    segments: tuple[int, ...]
+
+    @nn.compact
+    def __call__(self, tokens: jax.Array, mask: jax.Array) -> jax.Array:
+        return modality_pool(tokens, mask, self.segments)
 
 
 class AttentionPooling(nn.Module):
@@ -86,17 +116,23 @@ class AttentionPooling(nn.Module):
         return pooled.reshape(batch, self.num_queries * out_dim)
 
 
-def filter_input(tokens, mask, pooling: str) -> np.ndarray:
+def filter_input(tokens, mask, pooling: str, segments=None) -> np.ndarray:
     """The one definition of a VL filter's input from token latents ``[B, T, D]`` + mask
     ``[B, T]`` (used by latent builds, training and deployment alike):
 
     - ``mean``: the masked mean ``z`` ``[B, D]`` (the paper's; cached as is);
+    - ``modality``: :func:`modality_pool` over ``segments`` (the encoder's token counts per
+      modality, required), ``[B, S * D]`` (cached as is);
     - ``attention``: the tokens with the mask as one more channel, ``[B, T, D + 1]`` (masked
       tokens zeroed): the filter's own :class:`AttentionPooling` reads them
       (:func:`split_filter_input`), so actor and critic still take one array.
     """
     if pooling == "mean":
         return np.asarray(mean_pool(tokens, mask))
+    if pooling == "modality":
+        if not segments:
+            raise ValueError("modality pooling needs the encoder's token segments (Encoder.token_segments)")
+        return np.asarray(modality_pool(tokens, mask, segments))
     if pooling == "attention":
         tokens, mask = np.asarray(tokens, np.float32), np.asarray(mask, bool)
         _check_shapes(tokens, mask)
@@ -110,10 +146,16 @@ def split_filter_input(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     return x[..., :-1], x[..., -1] > 0.5
 
 
-def make_pooling(name: str, *, num_queries: int = 1, num_heads: int = 4, out_dim: int | None = None) -> nn.Module:
-    """The pooling module called ``name`` (one of :data:`POOLINGS`)."""
+def make_pooling(name: str, *, num_queries: int = 1, num_heads: int = 4, out_dim: int | None = None,
+                 segments: tuple[int, ...] | None = None) -> nn.Module:
+    """The pooling module called ``name`` (one of :data:`POOLINGS`; ``modality`` takes the
+    encoder's ``segments``)."""
     if name == "mean":
         return MeanPooling()
+    if name == "modality":
+        if not segments:
+            raise ValueError("modality pooling needs the encoder's token segments (Encoder.token_segments)")
+        return ModalityPooling(tuple(int(c) for c in segments))
     if name == "attention":
         return AttentionPooling(num_queries=num_queries, num_heads=num_heads, out_dim=out_dim)
     raise ValueError(f"pooling={name!r} is not one of {', '.join(POOLINGS)}")
