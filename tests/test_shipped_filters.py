@@ -51,7 +51,7 @@ def test_shipped_filter_loads_and_matches_the_task(task, kind):
     spec = loaded.spec
     assert spec.params_sha256 is not None
     assert (spec.task, spec.kind, spec.obs_mode) == (task, kind, obs_mode)
-    assert spec.obs_size == (env.observation_size if obs_mode == "gt" else spec.vl.token_dim)
+    assert spec.obs_size == (env.observation_size if obs_mode == "gt" else spec.vl.pooled_width)
     assert spec.action_size == env.action_size
     assert tuple(spec.vocabulary) == tuple(env.vocabulary)
     assert spec.n_filters == (1 if kind == "general" else env.constraint_size)
