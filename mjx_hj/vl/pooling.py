@@ -52,13 +52,20 @@ def mean_pool(tokens: jax.Array, mask: jax.Array) -> jax.Array:
     return total / jnp.maximum(jnp.sum(weights, axis=1), 1.0)
 
 
+def _segment_counts(segments) -> tuple[int, ...]:
+    """Modality pooling's token counts (``Encoder.token_segments``), required."""
+    if not segments:
+        raise ValueError("modality pooling needs the encoder's token segments (Encoder.token_segments)")
+    return tuple(int(c) for c in segments)
+
+
 def modality_pool(tokens: jax.Array, mask: jax.Array, segments) -> jax.Array:
     """:func:`mean_pool` of each segment of T (``segments``: token counts in order, summing to
     T), concatenated -> [B, len(segments) * D]."""
     tokens, mask = jnp.asarray(tokens), jnp.asarray(mask, dtype=bool)
     _check_shapes(tokens, mask)
-    counts = [int(c) for c in segments]
-    if not counts or min(counts) < 1 or sum(counts) != tokens.shape[1]:
+    counts = _segment_counts(segments)
+    if min(counts) < 1 or sum(counts) != tokens.shape[1]:
         raise ValueError(f"segments {counts} must be positive token counts summing to T={tokens.shape[1]}")
     bounds = np.cumsum([0, *counts])
     return jnp.concatenate([mean_pool(tokens[:, a:b], mask[:, a:b]) for a, b in zip(bounds[:-1], bounds[1:])],
@@ -130,8 +137,6 @@ def filter_input(tokens, mask, pooling: str, segments=None) -> np.ndarray:
     if pooling == "mean":
         return np.asarray(mean_pool(tokens, mask))
     if pooling == "modality":
-        if not segments:
-            raise ValueError("modality pooling needs the encoder's token segments (Encoder.token_segments)")
         return np.asarray(modality_pool(tokens, mask, segments))
     if pooling == "attention":
         tokens, mask = np.asarray(tokens, np.float32), np.asarray(mask, bool)
@@ -153,9 +158,7 @@ def make_pooling(name: str, *, num_queries: int = 1, num_heads: int = 4, out_dim
     if name == "mean":
         return MeanPooling()
     if name == "modality":
-        if not segments:
-            raise ValueError("modality pooling needs the encoder's token segments (Encoder.token_segments)")
-        return ModalityPooling(tuple(int(c) for c in segments))
+        return ModalityPooling(_segment_counts(segments))
     if name == "attention":
         return AttentionPooling(num_queries=num_queries, num_heads=num_heads, out_dim=out_dim)
     raise ValueError(f"pooling={name!r} is not one of {', '.join(POOLINGS)}")
