@@ -125,14 +125,60 @@ class TouchProbe(Wrapper):
 
     def nominal_action(self, state: State) -> jax.Array:
         """Reach straight for the approached object (gripper open, pointing down)."""
-        base, d = self.env, state.data["physics"]
-        k = state.data["probe_object"]
-        height = jnp.asarray([s.height for s in base.specs])[k]
-        target = jnp.append(d.mocap_pos[base._object_mocap][k, :2],
-                            jnp.minimum(height, self.config.reach_height) + 0.005)
-        scale = jnp.asarray(base.control.max_translation)
-        move = towards(base.scene.tcp_pos(d), target, scale, 1.0)
-        if base.action_size == 3:
-            return move
-        rot = jnp.clip(orientation_error(base.scene.tcp_rot(d), jnp.asarray(DOWN)) / 0.5, -1.0, 1.0)
-        return jnp.concatenate([move, rot, -jnp.ones((1,))])
+        return reach_action(self.env, state.data["physics"], state.data["probe_object"], self.config.reach_height)
+
+
+def reach_action(base: AvoidTask, d: mjx.Data, k: jax.Array, reach_height: float) -> jax.Array:
+    """The probe's reach: the TCP straight at object ``k`` (aiming at ``min(height,
+    reach_height) + 5 mm``), at full speed, gripper open, pointing down."""
+    height = jnp.asarray([s.height for s in base.specs])[k]
+    target = jnp.append(d.mocap_pos[base._object_mocap][k, :2], jnp.minimum(height, reach_height) + 0.005)
+    scale = jnp.asarray(base.control.max_translation)
+    move = towards(base.scene.tcp_pos(d), target, scale, 1.0)
+    if base.action_size == 3:
+        return move
+    rot = jnp.clip(orientation_error(base.scene.tcp_rot(d), jnp.asarray(DOWN)) / 0.5, -1.0, 1.0)
+    return jnp.concatenate([move, rot, -jnp.ones((1,))])
+
+
+class ReachNominal(Wrapper):
+    """An avoid task's own scenes with the probe's reach as the nominal: each episode drives the
+    bare manipulator straight at one of the scene's objects, drawn uniformly at its reset
+    whether the constraint names it or not.
+
+    Behaviour data, not an evaluation protocol (``mjx-hj latents --nominal reach``): the task's
+    nominal passes the objects on its way to the goal, so its data holds few deliberate
+    approaches of an object the constraint leaves out; these episodes hold approaches of every
+    object under every constraint, touches of the named ones (h < 0) and of the benign ones
+    (h >= 0) alike, in the task's layouts (the probe's two-object layouts are not used). The
+    dynamics, the episode end and everything else are the task's.
+    """
+
+    def __init__(self, env: AvoidTask, reach_height: float = ProbeConfig.reach_height):
+        if not isinstance(env, AvoidTask):
+            raise ValueError(f"the reach nominal needs an avoid task (safe_grab, safe_wipe), got {env.name}")
+        super().__init__(env)
+        self.reach_height = reach_height
+
+    def __hash__(self) -> int:
+        return hash((type(self), type(self.env), self.env.config, self.reach_height))
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, ReachNominal) and hash(self) == hash(other)
+
+    @property
+    def name(self) -> str:
+        return f"{self.env.name}[reach]"
+
+    def _with_object(self, rng: jax.Array, state: State) -> State:
+        k = jax.random.randint(jax.random.fold_in(rng, 21), (), 0, self.constraint_size)
+        return state.replace(data=dict(state.data, reach_object=k.astype(jnp.int32)))
+
+    def reset(self, rng: jax.Array) -> State:
+        return self._with_object(rng, self.env.reset(rng))
+
+    def reset_with_constraint(self, rng: jax.Array, code: jax.Array) -> State:
+        return self._with_object(rng, self.env.reset_with_constraint(rng, code))
+
+    def nominal_action(self, state: State) -> jax.Array:
+        return reach_action(self.env, state.data["physics"], state.data["reach_object"], self.reach_height)

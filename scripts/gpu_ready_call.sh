@@ -6,8 +6,10 @@
 #          (session 18: 300 s plus the 104 s compile left no time for the sweep's own
 #          evaluation inside 500 s; the filters came back and were evaluated on the CPU),
 #          each variant deployed on the 50 fixed scenes (Sampling);
-#   vl [TASK] [POOLING]: the VL pipeline of TASK (default safe_grab; issue 13) with POOLING (mean,
-#          the default, or modality: a mean per modality) on 100k spread latents
+#   vl [TASK] [POOLING] [REACH]: the VL pipeline of TASK (default safe_grab; issue 13) with POOLING
+#          (mean, the default, or modality: a mean per modality), REACH more transitions of the
+#          probe's reach as the nominal if given (avoid tasks; session 21 on the CPU: probe CR 0.90 ->
+#          0.34 against as many more task-nominal rows), on 100k spread latents
 #          (131,072: whole shards), 20 epochs of 1000 gradient steps, main and probe evaluation
 #          (session 18, Safe Grab on an H200: latents 204 s, training ~20 s, main evaluation
 #          135 s; the probe did not fit in the call and ran on the CPU);
@@ -24,9 +26,14 @@
 #          6-9 on 16 cores: not the host's CPU. Session 20 (H100, 256 lanes, cut at 400 s):
 #          GL on the NVIDIA driver, six views 2,287 frames/s with 4x multisampling (2,908
 #          without), 0.50 trajectories/s: physics-bound (BENCHMARKS.md); dataset_physics next.
+#   dataset_split: where the build's batched iteration goes on the GPU (`mjx-hj bench dataset`):
+#          physics (env.step) and labels alone at 64 and 256 lanes, then the physics at 256
+#          lanes again while 14 view processes render six views (GL on the same GPU: does the
+#          step queue behind them?), then a six-camera build whose physics and videos take
+#          turns on the GPU (`--video-turns turns`), cut at 230 s;
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] | bench | bench_sweep | dataset [N] | dataset_physics
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | bench | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -42,7 +49,7 @@ sweep)
   tar czf "$OUT/sg_sweep.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp sg ;;
 vl)
   task=${2:-safe_grab}; pooling=${3:-mean}
-  POOLING=$pooling LATENTS_EXTRA="--exploration-noise-spread 1" timeout 560 bash scripts/gpu_vl_pipeline.sh "$task" 100000 20 "/tmp/vl_$task"
+  POOLING=$pooling REACH=${4:-} LATENTS_EXTRA="--exploration-noise-spread 1" timeout 560 bash scripts/gpu_vl_pipeline.sh "$task" 100000 20 "/tmp/vl_$task"
   tar czf "$OUT/vl_${task}_$pooling.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp "vl_$task" ;;
 bench)
   export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
@@ -70,6 +77,29 @@ print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NV
   python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -12 "$OUT/card.md"
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null
   tar czf "$OUT/traj_000000.tgz" -C /tmp/ds/trajectories traj_000000 ;;
+dataset_split)
+  six=agentview,frontview,birdview,sideview,galleryview,wristview
+  timeout 170 python3 -P -m mjx_hj.cli bench dataset --lanes 64 256 --parts physics labels --repeats 5 --json | tee "$OUT/split.jsonl"
+  # The same physics at 256 lanes while the view processes keep the GPU's GL busy.
+  timeout 130 python3 -P -m mjx_hj.cli bench render --task safe_grab --size 256 --views $six --workers 14 \
+      --batch 1024 --repeats 40 --multisamples 4 > "$OUT/render_beside.txt" 2>&1 &
+  render=$!; sleep 20
+  timeout 110 python3 -P -m mjx_hj.cli bench dataset --lanes 256 --parts physics --repeats 5 --json | tee "$OUT/split_beside_render.jsonl"
+  kill $render 2>/dev/null; wait $render 2>/dev/null; tail -3 "$OUT/render_beside.txt"
+  # The build with the physics and the videos taking turns on the GPU.
+  ( time timeout 230 python3 -P -m mjx_hj.cli dataset build --trajectories 500 --out /tmp/ds_turns --num-envs 256 \
+      --cameras ${six//,/ } --size 256 --workers 14 --video-turns turns ) > "$OUT/build_turns.log" 2>&1
+  grep -v "^dataset build \[" "$OUT/build_turns.log"; grep "^dataset build \[" "$OUT/build_turns.log" | awk 'NR % 10 == 0'
+  uptime ;;
+dataset_turns)
+  # The short form of dataset_split (for a call with under 10 device minutes left): the physics
+  # and labels alone at 256 lanes, then the turns build cut at 280 s.
+  six=agentview,frontview,birdview,sideview,galleryview,wristview
+  timeout 110 python3 -P -m mjx_hj.cli bench dataset --lanes 256 --parts physics labels --repeats 5 --json | tee "$OUT/split.jsonl"
+  ( time timeout 280 python3 -P -m mjx_hj.cli dataset build --trajectories 500 --out /tmp/ds_turns --num-envs 256 \
+      --cameras ${six//,/ } --size 256 --workers 14 --video-turns turns ) > "$OUT/build_turns.log" 2>&1
+  grep -v "^dataset build \[" "$OUT/build_turns.log"; grep "^dataset build \[" "$OUT/build_turns.log" | awk 'NR % 10 == 0'
+  uptime ;;
 dataset_physics)
   # Session 20 (256 lanes, six cameras): the main process spent its time stepping (315 s
   # physics with a 138 s compile, 48 s waiting for workers) and 256 lanes gave 0.50
@@ -80,6 +110,6 @@ dataset_physics)
         --num-envs $lanes --cameras ) > "$OUT/physics_$lanes.log" 2>&1
     grep -v "^dataset build \[" "$OUT/physics_$lanes.log"; grep "^dataset build \[" "$OUT/physics_$lanes.log" | tail -2
   done ;;
-*) echo "unknown mode $mode: expected sweep, vl, bench, bench_sweep, dataset or dataset_physics" >&2; exit 2 ;;
+*) echo "unknown mode $mode: expected sweep, vl, bench, bench_sweep, dataset, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
 esac
 ls -la "$OUT"

@@ -3,7 +3,9 @@
 # SAC-HJ training on them, then the main, constraint and OOD evaluations on 50 fixed scenes.
 # Usage (on the device machine, after `source scripts/gpu_env.sh`):
 #   [POOLING=mean|modality] [LATENTS_EXTRA="--exploration-noise-spread 1 ..."] [TRAIN_EXTRA="--twin-min-weight 0.5 ..."] \
-#     bash scripts/gpu_vl_pipeline.sh TASK TRANSITIONS EPOCHS OUTDIR [SUITE]
+#     [REACH=N] bash scripts/gpu_vl_pipeline.sh TASK TRANSITIONS EPOCHS OUTDIR [SUITE]
+# REACH=N (avoid tasks) adds N latent transitions whose nominal is the probe's reach at an object
+# drawn per episode (`mjx-hj latents --nominal reach`, seed 1), trained on with the main set.
 set -uo pipefail
 task=$1; transitions=$2; epochs=$3; out=$4; suite=${5:-}; pooling=${POOLING:-mean}
 mjxhj() { python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys.argv[1:]))" "$@"; }
@@ -11,8 +13,15 @@ mkdir -p "$out"
 t0=$(date +%s)
 mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "$transitions" --num-envs 512 \
   --steps 64 --shard-size 32768 --size 64 --workers 16 ${LATENTS_EXTRA:-} --out "/tmp/lat_$task" 2>&1 | tail -4 | tee "$out/latents.log"
+sets="/tmp/lat_$task"
+if [ -n "${REACH:-}" ]; then
+  mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "$REACH" --num-envs 512 \
+    --steps 64 --shard-size 32768 --size 64 --workers 16 --nominal reach --seed 1 ${LATENTS_EXTRA:-} \
+    --out "/tmp/lat_${task}_reach" 2>&1 | tail -2 | tee "$out/latents_reach.log"
+  sets="$sets /tmp/lat_${task}_reach"
+fi
 t1=$(date +%s)
-mjxhj train --task "$task" --obs vl --latents "/tmp/lat_$task" --pooling "$pooling" --filter general --out "$out/train" \
+mjxhj train --task "$task" --obs vl --latents $sets --pooling "$pooling" --filter general --out "$out/train" \
   --epochs "$epochs" --grad-steps 1000 --batch-size 1024 --hidden-size 256 --depth 3 --storage-dtype float16 ${TRAIN_EXTRA:-} --quiet 2>&1 | tail -8 | tee "$out/train.log"
 t2=$(date +%s)
 mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --scenes 50 --out "$out/eval_main" 2>&1 | tail -12

@@ -80,6 +80,30 @@ def test_resume_skips_finished_and_rebuilds_the_same(built, tmp_path):
         b.build(b.DatasetConfig(**{**CONFIG.as_json(), "cameras": ("agentview",), "seed": 1}), copy)
 
 
+def test_videos_taking_turns_with_the_physics_write_the_same_bytes(built, tmp_path, monkeypatch):
+    """`--video-turns turns`: the physics waits for the videos whenever the backlog is reached
+    (here after every trajectory); the dataset is the same as the overlapping build's."""
+    out, _ = built
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    for i in range(CONFIG.trajectories):
+        shutil.rmtree(copy / "trajectories" / b.traj_name(i))
+    drains = []
+    real_drain = b.TrajectoryWriter.drain
+    monkeypatch.setattr(b, "TURN_BACKLOG", 1)
+    monkeypatch.setattr(b.TrajectoryWriter, "drain", lambda self: drains.append(len(self.pending)) or real_drain(self))
+    report = b.build(CONFIG, copy, workers=1, video_turns="turns")
+    assert report.built == CONFIG.trajectories
+    assert len(drains) > 1 and max(drains) >= 1  # turns taken before the final drain
+    for i in range(CONFIG.trajectories):
+        a, c = out / "trajectories" / b.traj_name(i), copy / "trajectories" / b.traj_name(i)
+        assert (a / "data.csv").read_bytes() == (c / "data.csv").read_bytes()
+        assert {p.name: p.read_bytes() for p in (a / "videos").iterdir()} == \
+            {p.name: p.read_bytes() for p in (c / "videos").iterdir()}
+    with pytest.raises(ValueError, match=r"unknown video_turns 'always'; accepted: \['overlap', 'turns'\]"):
+        b.build(CONFIG, tmp_path / "bad", video_turns="always")
+
+
 def test_chunked_and_refill_rollouts_agree(built, tmp_path):
     """The two rollouts run one definition of a trajectory: the chunked build of CONFIG names the
     same scenes, constraints and perturbations as the (default) refill build, its states agree

@@ -192,7 +192,7 @@ def test_a_build_cut_by_sigterm_reports_what_it_measured(tmp_path, monkeypatch, 
     import os
     import signal
 
-    def long_build(config, out, progress=None, workers=0):
+    def long_build(config, out, progress=None, workers=0, video_turns="overlap"):
         report = b.BuildReport(built=1, skipped=0, seconds=4.0, compile_s=2.0, steady_built=1, steady_s=2.0,
                                physics_s=2.5, video_seconds={"render_s": 3.0, "draw_s": 0.5, "encode_s": 1.0,
                                                              "wait_s": 1.0})

@@ -192,3 +192,9 @@ def test_videos_without_a_renderer_fail_before_the_rollouts(tmp_path):
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mjx-hj eval: error: "), done.stderr
     assert not out.exists()
+
+
+def test_bench_dataset_bad_part_and_lanes_are_errors(capsys):
+    line = error_line(capsys, ["bench", "dataset", "--parts", "render"], "bench dataset")
+    assert "'render'" in line and "physics" in line and "labels" in line
+    assert "--lanes=0" in error_line(capsys, ["bench", "dataset", "--lanes", "0"], "bench dataset")

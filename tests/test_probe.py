@@ -59,3 +59,37 @@ def test_cli_constraint_protocol_row_and_report(tmp_path, capsys):
     assert "| Nominal | -- | 1.000 (--) | 1.000 (--) | n/a | n/a | -- |" in merged
     assert main(argv[:2] + ["stack_blocks_3"] + argv[3:]) == 2
     assert "needs an avoid task" in capsys.readouterr().err
+
+
+def test_reach_nominal_drives_at_named_and_benign_objects_in_the_task_scenes(base):
+    """The latents' reach behaviour (``--nominal reach``): every episode ends at its drawn object,
+    the named ones break h and the benign ones do not need to; both kinds occur."""
+    import jax
+
+    from mjx_hj.envs.probe import ReachNominal
+
+    env = ReachNominal(base)
+    B = 12
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(3), B))
+
+    def body(s, _):
+        n = jax.vmap(env.step)(s, jax.vmap(env.nominal_action)(s))
+        return n, n.h
+
+    final, h = jax.jit(lambda s: jax.lax.scan(body, s, None, length=30))(state)
+    k = np.asarray(final.data["reach_object"])
+    np.testing.assert_array_equal(k, np.asarray(state.data["reach_object"]))  # one object per episode
+    d = final.data["physics"]
+    tcp = np.asarray(jax.vmap(base.scene.tcp_pos)(d))[:, :2]
+    target = np.asarray(d.mocap_pos[:, base._object_mocap])[np.arange(B), k, :2]
+    assert np.all(np.linalg.norm(tcp - target, axis=1) < 0.08)  # at the object (its footprint)
+    named = np.asarray(final.data["code"])[np.arange(B), k] > 0.5
+    assert named.any() and (~named).any()
+    assert np.all(np.asarray(h).min(0)[named] < 0)  # touching a named object breaks h
+    with pytest.raises(ValueError, match="needs an avoid task"):
+        ReachNominal(make("stack_blocks_3"))
+    from mjx_hj.vl.latents import LatentBuildConfig, behaviour_env
+
+    assert behaviour_env(base, "task") is base
+    with pytest.raises(ValueError, match=r"nominal='probe' is not one of \['task', 'reach'\]"):
+        LatentBuildConfig(nominal="probe")

@@ -416,7 +416,7 @@ def _summary(meta: dict[str, Any]) -> str:
         f"length: {meta['length']} frames ({meta['steps']} actions); success: {meta['success']}; "
         f"violation: {meta['violation']} ({meta['failure_frames']} failure frames, first at {meta['first_failure_frame']})",
         f"nominal: {meta['nominal'] if meta['nominal'] == 'scripted' else 'policy ' + meta['nominal']['policy']}",
-        f"nominal perturbation: " + ", ".join(f"{k}={v:.3f}" for k, v in meta["perturbation"].items()),
+        "nominal perturbation: " + ", ".join(f"{k}={v:.3f}" for k, v in meta["perturbation"].items()),
         f"cameras: {', '.join(meta['cameras']) or 'none'}; videos: {', '.join(meta['videos']) or 'none'}",
     ]
     return "\n".join(lines) + "\n"
@@ -530,14 +530,23 @@ class TrajectoryWriter:
     steps on while earlier trajectories render and encode. A trajectory counts once its
     directory is complete."""
 
-    def __init__(self, out: Path, config: DatasetConfig, env: DatasetScene, views: "ViewPool | None"):
+    def __init__(self, out: Path, config: DatasetConfig, env: DatasetScene, views: "ViewPool | None",
+                 backlog: int | None = None):
         self.out, self.config, self.env, self.views = out, config, env, views
+        self.backlog = backlog  # None: overlap; else the turns' backlog (VIDEO_TURNS)
         self.pending: dict[int, tuple[Path, Path, dict[str, Any]]] = {}
 
     def write(self, index: int, result: dict[str, Any]) -> int:
         """Start trajectory ``index``; returns how many trajectories are now complete."""
         done, self.pending[index] = start_trajectory(self.out, self.config, self.env, index, result, self.views)
         return self._finish(done)
+
+    def take_turn(self) -> int:
+        """With turns: once the backlog is reached, wait for every video in flight (the physics
+        pauses: its wait counts as waiting for view workers); returns how many trajectories that completed."""
+        if self.backlog is None or len(self.pending) < self.backlog:
+            return 0
+        return self.drain()
 
     def drain(self) -> int:
         """Wait for every video in flight; returns how many trajectories that completed."""
@@ -613,13 +622,25 @@ def check_config(out: Path, config: DatasetConfig) -> None:
     outputs.write_text_atomic(path, json.dumps({"format_version": FORMAT_VERSION, **config.as_json()}, indent=1))
 
 
+# How the view workers share the machine with the physics (``build(video_turns=...)``): "overlap"
+# renders while the physics steps on; "turns" lets the physics wait whenever TURN_BACKLOG x
+# workers trajectories await their videos, until they are done, so that the workers' GL and the
+# physics never run at once (one GPU time-slices its GL and CUDA contexts).
+VIDEO_TURNS: tuple[str, ...] = ("overlap", "turns")
+TURN_BACKLOG = 4
+
+
 def build(config: DatasetConfig, out: str | os.PathLike,
-          progress: Callable[[dict[str, Any]], None] | None = None, workers: int = 0) -> BuildReport:
+          progress: Callable[[dict[str, Any]], None] | None = None, workers: int = 0,
+          video_turns: str = "overlap") -> BuildReport:
     """Build (or resume) the dataset in ``out``; returns what was built and skipped.
 
     ``workers``: view processes (:class:`~mjx_hj.envs.views.ViewPool`) that each render and
-    encode one trajectory's videos while the physics steps on (0: all in this process). Not
-    part of the dataset's identity: any count writes the same bytes."""
+    encode one trajectory's videos while the physics steps on (0: all in this process);
+    ``video_turns`` (``VIDEO_TURNS``): whether they overlap the physics or take turns with it.
+    Neither is part of the dataset's identity: any choice writes the same bytes."""
+    if video_turns not in VIDEO_TURNS:
+        raise ValueError(f"unknown video_turns {video_turns!r}; accepted: {list(VIDEO_TURNS)}")
     out = Path(out)
     env = scene_for(config.scene_config())  # checks the family and distractor names
     out.mkdir(parents=True, exist_ok=True)
@@ -636,7 +657,8 @@ def build(config: DatasetConfig, out: str | os.PathLike,
     tally = _Tally(config, progress, views)
     try:
         loop = _build_refill if config.rollout == "refill" else _build_chunked
-        writer = TrajectoryWriter(out, config, env, views)
+        backlog = TURN_BACKLOG * max(views.workers, 1) if views is not None and video_turns == "turns" else None
+        writer = TrajectoryWriter(out, config, env, views, backlog)
         loop(config, out, env, writer, tally)
         started = time.perf_counter()
         drained = writer.drain()
@@ -713,6 +735,7 @@ def _build_chunked(config: DatasetConfig, out: Path, env: DatasetScene, writer: 
         tally.lane_iterations += B * total
         tally.active_iterations += int(np.minimum(np.asarray(result["length"]) + config.settle_steps, total).sum())
         written = sum(writer.write(i, jax.tree_util.tree_map(lambda x: x[i - c * B], result)) for i in todo)
+        written += writer.take_turn()
         tally.finished(written, started, steady=not first)
 
 
@@ -763,5 +786,6 @@ def _build_refill(config: DatasetConfig, out: Path, env: DatasetScene, writer: T
                               **jax.tree_util.tree_map(lambda x: x[b], fixed))
                 written += writer.write(lane_of[b], member)
                 lane_of[b], parts[b] = None, []
+        written += writer.take_turn()
         tally.finished(written, started, steady=calls > 0)
         calls += 1

@@ -21,11 +21,13 @@ from mjx_hj.errors import UserError
 
 
 def register(commands: Any, bench: Any) -> None:
-    """Add ``dataset`` (build, check, card, policy) to the hub's sub-commands (no bench)."""
-    from mjx_hj.dataset.build import ROLLOUTS, DatasetConfig
+    """Add ``dataset`` (build, check, card, policy) to the hub's sub-commands, and ``bench dataset``."""
+    from mjx_hj.dataset import bench as dataset_bench
+    from mjx_hj.dataset.build import ROLLOUTS, TURN_BACKLOG, VIDEO_TURNS, DatasetConfig
     from mjx_hj.dataset.policy import PolicyConfig
     from mjx_hj.dataset.scene import DESIGNATIONS, LAYOUT_FAMILIES
 
+    dataset_bench.register(bench)
     d = DatasetConfig()
     p = commands.add_parser("dataset", help="the safety-critical trajectory dataset: build, check, card, policy")
     sub = p.add_subparsers(dest="dataset_command", required=True)
@@ -57,6 +59,10 @@ def register(commands: Any, bench: Any) -> None:
     b.add_argument("--workers", type=int, default=0,
                    help="processes that render and encode trajectories' videos while the physics goes on "
                         "(0: all in this process); the same bytes for any count")
+    b.add_argument("--video-turns", default=VIDEO_TURNS[0], choices=list(VIDEO_TURNS),
+                   help="overlap: the workers render while the physics steps; turns: the physics waits whenever "
+                        f"{TURN_BACKLOG} x workers trajectories await videos (one GPU time-slices GL and CUDA); "
+                        "the same bytes either way")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=run_build)
     c = sub.add_parser("check", help="counts, rows vs video frames, labels vs distances")
@@ -104,7 +110,7 @@ def run_build(args: argparse.Namespace) -> int:
     # A build cut by its time limit (SIGTERM) reports what it measured, as an interrupted one does.
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        report = build(config, out, progress=progress, workers=args.workers)
+        report = build(config, out, progress=progress, workers=args.workers, video_turns=args.video_turns)
     except KeyboardInterrupt:
         bar.close()
         if "report" in latest:

@@ -35,6 +35,9 @@ def register(commands: Any, bench: Any) -> None:
     p.add_argument("--multisamples", type=int, default=defaults.multisamples, help="anti-aliasing samples (0: off)")
     p.add_argument("--encode-batch", type=int, default=defaults.encode_batch, help="rows per encoder call")
     p.add_argument("--recovery", default=defaults.recovery, help=f"one of {', '.join(lib.RECOVERIES)}: shipped GT filter recoveries, or the noisy nominal only")
+    p.add_argument("--nominal", default=defaults.nominal, choices=list(lib.NOMINALS),
+                   help="the nominal the mixture perturbs and filters: the task's, or (avoid tasks) the constraint "
+                        "probe's straight reach at an object drawn per episode, named or not")
     p.add_argument("--exploration-noise", type=float, default=defaults.exploration_noise,
                    help="std of the behaviour's Gaussian action noise (the learner's default)")
     p.add_argument("--exploration-noise-spread", type=float, default=defaults.exploration_noise_spread,
@@ -65,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         shard_size=args.shard_size, num_envs=args.num_envs, steps=args.steps, image_size=args.size,
         multisamples=args.multisamples, encode_batch=args.encode_batch, recovery=args.recovery,
         exploration_noise=args.exploration_noise, exploration_noise_spread=args.exploration_noise_spread,
-        behaviour_filter=args.behaviour_filter, seed=args.seed)
+        behaviour_filter=args.behaviour_filter, nominal=args.nominal, seed=args.seed)
     if args.workers is not None and args.workers < 0:
         raise ValueError(f"--workers={args.workers} must be >= 0 (0 renders in this process)")
 

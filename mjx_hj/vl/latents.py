@@ -22,6 +22,9 @@ FORMAT = "mjx-hj latents v1"
 METADATA = "latents.json"
 LATENT_POOLINGS = ("mean", "modality", "tokens")  # "tokens": the whole sequence, for attention pooling
 POOLED_LATENTS = ("mean", "modality")  # cached as the filter input itself (the filter's pooling)
+# The nominal the behaviour mixture perturbs and filters: the task's own, or the constraint
+# probe's straight reach at an object drawn per episode (mjx_hj.envs.probe.ReachNominal; avoid tasks).
+NOMINALS = ("task", "reach")
 RECOVERIES = ("shipped", "none")  # "shipped": checkpoints/<task>/general gives the recoveries
 SHARD_FILES = "files.json"  # inside a shard: sha256 of each array file (the shard's own record)
 TMP_SUFFIX = ".tmp"
@@ -31,7 +34,7 @@ PANDA_JOINT_SPEED = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
 # Fields of a build's config that do not change any shard's content (resume may change them).
 _NOT_IDENTITY = ("transitions",)
 # Config fields added since v1 builds began, with the value older builds were made with.
-_ADDED_FIELDS = {"behaviour_filter": "", "exploration_noise_spread": 0.0}
+_ADDED_FIELDS = {"behaviour_filter": "", "exploration_noise_spread": 0.0, "nominal": "task"}
 # Per-row arrays of a shard besides the latents and next_index, stored as float16.
 _ROW_ARRAYS = ("obs", "action", "a_nom", "h", "next_h", "done", "truncated", "flags")
 NO_CONSTRAINT_TEXT = "none"  # a code naming no target (possible mid-episode on Stack Blocks)
@@ -77,6 +80,7 @@ class LatentBuildConfig:
     exploration_noise_spread: float = dataclasses.field(
         default_factory=lambda: _train_default("exploration_noise_spread"))
     recovery: str = "shipped"
+    nominal: str = "task"  # one of NOMINALS
     # A VL filter directory (``mjx-hj train --obs vl``) whose actor and deployed filter, reading
     # the latents of each step's views, replace the shipped GT filter in the mixture: a round of
     # fresh data collected with the current VL filter. "" : the ``recovery`` rule.
@@ -96,6 +100,8 @@ class LatentBuildConfig:
             raise ValueError(f"encoder={self.encoder!r}: give an encoder spec (gt, hf:<dir>, default)")
         if self.pooling not in LATENT_POOLINGS:
             raise ValueError(f"pooling={self.pooling!r} is not one of {list(LATENT_POOLINGS)}")
+        if self.nominal not in NOMINALS:
+            raise ValueError(f"nominal={self.nominal!r} is not one of {list(NOMINALS)}")
         if self.recovery not in RECOVERIES:
             raise ValueError(f"recovery={self.recovery!r} is not one of {list(RECOVERIES)}")
         if not isinstance(self.behaviour_filter, (str, os.PathLike)):
@@ -352,6 +358,18 @@ def _behaviour_filter(config: LatentBuildConfig) -> tuple[Any, Path | None, str 
     return None, None, None
 
 
+def behaviour_env(env: Any, nominal: str) -> Any:
+    """The env whose nominal the mixture runs: ``env`` itself (``"task"``) or the probe's reach
+    at an object drawn per episode (``"reach"``, :class:`mjx_hj.envs.probe.ReachNominal`)."""
+    if nominal == "task":
+        return env
+    if nominal == "reach":
+        from mjx_hj.envs.probe import ReachNominal
+
+        return ReachNominal(env)
+    raise ValueError(f"nominal={nominal!r} is not one of {list(NOMINALS)}")
+
+
 _BEHAVIOURS: dict[tuple, Behaviour] = {}
 _MAX_BEHAVIOURS = 4
 
@@ -366,7 +384,7 @@ def behaviour_for(env: Any, config: LatentBuildConfig) -> Behaviour:
         filter_key = (os.path.abspath(config.behaviour_filter), read_spec(config.behaviour_filter).params_sha256)
     key = (config.task, config.num_envs, config.steps, config.behaviour_nominal,
            config.behaviour_actor, config.exploration_noise, config.exploration_noise_spread, config.recovery,
-           filter_key)
+           config.nominal, filter_key)
     if key not in _BEHAVIOURS:
         if len(_BEHAVIOURS) >= _MAX_BEHAVIOURS:
             _BEHAVIOURS.pop(next(iter(_BEHAVIOURS)))
@@ -576,7 +594,7 @@ def build_latents(
 
     start = time.perf_counter()
     out = Path(out_dir)
-    env = registry.make(config.task)
+    env = behaviour_env(registry.make(config.task), config.nominal)
     if env.mj_model is None:
         raise ValueError(f"task {config.task!r} has no MuJoCo model to render; latent datasets need a Panda task")
     encoder = encoder_for_env(config.encoder, env)
