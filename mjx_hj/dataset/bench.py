@@ -1,6 +1,6 @@
 """``mjx-hj bench dataset``: where a dataset build's batched iteration spends its time (issue 14).
 
-    mjx-hj bench dataset [--lanes 64 256] [--parts physics labels iteration] [--solver-iterations 10]
+    mjx-hj bench dataset [--lanes 64 256] [--parts physics labels iteration start segment] [--solver-iterations 10]
                          [--kinematic-obstacles] [--repeats 3] [--json]
 
 One iteration of the build (``mjx_hj.dataset.build._rollout``'s scan body: the labels of the
@@ -14,7 +14,7 @@ then ``REFILL_SEGMENT`` iterations of every lane, records stacked), without its 
 from the build's own trajectory start followed by ``--warmup`` steps of the physics, so the arm
 is moving and the objects are resting on the table. Reported per part and lane count: the
 compile, the best of ``--repeats`` calls and lane-iterations/s, with the model's sizes (dofs,
-contact slots, collision pairs) and the machine. Nothing is written: the build's own split
+geoms, contact slots, constraint rows, solver iterations) and the machine. Nothing is written: the build's own split
 (``mjx-hj dataset build``) says how it adds up with video workers and writing.
 """
 
