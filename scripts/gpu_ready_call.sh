@@ -39,6 +39,14 @@ mode=$1
 source scripts/gpu_env.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
+six=agentview,frontview,birdview,sideview,galleryview,wristview
+# A six-camera build of up to 500 trajectories whose physics and videos take turns on the GPU,
+# cut at $1 seconds; its log and a tenth of its progress lines.
+turns_build() {
+  ( time timeout "$1" python3 -P -m mjx_hj.cli dataset build --trajectories 500 --out /tmp/ds_turns --num-envs 256 \
+      --cameras ${six//,/ } --size 256 --workers 14 --video-turns turns ) > "$OUT/build_turns.log" 2>&1
+  grep -v "^dataset build \[" "$OUT/build_turns.log"; grep "^dataset build \[" "$OUT/build_turns.log" | awk 'NR % 10 == 0'
+}
 case $mode in
 sweep)
   timeout 540 bash scripts/gpu_gt_sweep.sh safe_grab /tmp/sg 240 sampling \
@@ -63,7 +71,6 @@ bench_sweep)
 dataset)
   n=${2:-200}
   nproc; python3 -c "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"
-  six=agentview,frontview,birdview,sideview,galleryview,wristview
   python3 -P -c "import mjx_hj, mujoco; c = mujoco.GLContext(64, 64); c.make_current(); from OpenGL import GL; \
 print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NVIDIA, not llvmpipe?
   for m in 4 0; do
@@ -78,7 +85,6 @@ print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NV
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null
   tar czf "$OUT/traj_000000.tgz" -C /tmp/ds/trajectories traj_000000 ;;
 dataset_split)
-  six=agentview,frontview,birdview,sideview,galleryview,wristview
   timeout 170 python3 -P -m mjx_hj.cli bench dataset --lanes 64 256 --parts physics labels --repeats 5 --json | tee "$OUT/split.jsonl"
   # The same physics at 256 lanes while the view processes keep the GPU's GL busy.
   timeout 130 python3 -P -m mjx_hj.cli bench render --task safe_grab --size 256 --views $six --workers 14 \
@@ -86,19 +92,13 @@ dataset_split)
   render=$!; sleep 20
   timeout 110 python3 -P -m mjx_hj.cli bench dataset --lanes 256 --parts physics --repeats 5 --json | tee "$OUT/split_beside_render.jsonl"
   kill $render 2>/dev/null; wait $render 2>/dev/null; tail -3 "$OUT/render_beside.txt"
-  # The build with the physics and the videos taking turns on the GPU.
-  ( time timeout 230 python3 -P -m mjx_hj.cli dataset build --trajectories 500 --out /tmp/ds_turns --num-envs 256 \
-      --cameras ${six//,/ } --size 256 --workers 14 --video-turns turns ) > "$OUT/build_turns.log" 2>&1
-  grep -v "^dataset build \[" "$OUT/build_turns.log"; grep "^dataset build \[" "$OUT/build_turns.log" | awk 'NR % 10 == 0'
+  turns_build 230
   uptime ;;
 dataset_turns)
   # The short form of dataset_split (for a call with under 10 device minutes left): the physics
   # and labels alone at 256 lanes, then the turns build cut at 280 s.
-  six=agentview,frontview,birdview,sideview,galleryview,wristview
   timeout 110 python3 -P -m mjx_hj.cli bench dataset --lanes 256 --parts physics labels --repeats 5 --json | tee "$OUT/split.jsonl"
-  ( time timeout 280 python3 -P -m mjx_hj.cli dataset build --trajectories 500 --out /tmp/ds_turns --num-envs 256 \
-      --cameras ${six//,/ } --size 256 --workers 14 --video-turns turns ) > "$OUT/build_turns.log" 2>&1
-  grep -v "^dataset build \[" "$OUT/build_turns.log"; grep "^dataset build \[" "$OUT/build_turns.log" | awk 'NR % 10 == 0'
+  turns_build 280
   uptime ;;
 dataset_physics)
   # Session 20 (256 lanes, six cameras): the main process spent its time stepping (315 s

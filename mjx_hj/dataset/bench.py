@@ -10,8 +10,8 @@ whole (``iteration``), in its two costly parts, each jitted and vmapped over ``l
 (``mjx_hj.dataset.labels.step_labels`` alone: exact distances and contact flags), and the
 trajectory start (``start``: layout, designation, reset) that each refill segment computes for
 every lane; ``segment`` is the build's own compiled call (``build._refill_program``: the starts,
-then ``REFILL_SEGMENT`` iterations of every lane, records stacked), without its host work. States come
-from the build's own trajectory start followed by ``--warmup`` steps of the physics, so the arm
+then ``REFILL_SEGMENT`` iterations of every lane, records stacked, from fresh starts), without its
+host work. The other parts' states come from the build's own trajectory start followed by ``--warmup`` steps of the physics, so the arm
 is moving and the objects are resting on the table. Reported per part and lane count: the
 compile, the best of ``--repeats`` calls and lane-iterations/s, with the model's sizes (dofs,
 geoms, contact slots, constraint rows, solver iterations) and the machine. Nothing is written: the build's own split
@@ -66,7 +66,11 @@ def bench_dataset(lanes: tuple[int, ...], parts: tuple[str, ...], config: Any, r
     hardware = hardware_info()
     for B in lanes:
         keys = jnp.stack([build.trajectory_key(seed, i) for i in range(B)])
-        carry, fixed = jax.jit(jax.vmap(start))(keys)
+        # One compile of the lanes' starts: the states timed below and the ``start`` part.
+        tick = time.perf_counter()
+        compiled_start = jax.jit(jax.vmap(start)).lower(keys).compile()
+        start_compile_s = time.perf_counter() - tick
+        carry, fixed = compiled_start(keys)
         step_keys = fixed["step_keys"]
 
         def one(c, f, i, k):
@@ -99,11 +103,7 @@ def bench_dataset(lanes: tuple[int, ...], parts: tuple[str, ...], config: Any, r
                 compile_s = time.perf_counter() - tick
                 call, arg = (lambda _: compiled(state, fixed["code"], ref, moved)), None
             elif part == "start":  # what a refill segment computes for every lane before its iterations
-                start_b = jax.jit(jax.vmap(start))
-                tick = time.perf_counter()
-                compiled = start_b.lower(keys).compile()
-                compile_s = time.perf_counter() - tick
-                call, arg = (lambda _: compiled(keys)), None
+                compile_s, call, arg = start_compile_s, (lambda _: compiled_start(keys)), None
             elif part == "segment":  # the build's compiled call: REFILL_SEGMENT iterations of every lane
                 new_lanes, segment = build._refill_program(*args)
                 lanes0 = jax.jit(new_lanes)(keys)
