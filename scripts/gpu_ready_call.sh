@@ -27,10 +27,8 @@
 #          GL on the NVIDIA driver, six views 2,287 frames/s with 4x multisampling (2,908
 #          without), 0.50 trajectories/s: physics-bound (BENCHMARKS.md); dataset_physics next.
 #   dataset_split: where the build's batched iteration goes on the GPU (`mjx-hj bench dataset`):
-#          physics (env.step) and labels alone at 64 and 256 lanes, then the physics at 256
-#          lanes again while 14 view processes render six views (GL on the same GPU: does the
-#          step queue behind them?), then a six-camera build whose physics and videos take
-#          turns on the GPU (`--video-turns turns`), cut at 230 s;
+#          the physics (env.step) alone at 256, 1024 and 4096 lanes (is the step's time flat in
+#          the width?), the labels and the build's own 16-iteration segment at 1024 lanes;
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
 # Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | bench | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
@@ -85,14 +83,16 @@ print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NV
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null
   tar czf "$OUT/traj_000000.tgz" -C /tmp/ds/trajectories traj_000000 ;;
 dataset_split)
-  timeout 170 python3 -P -m mjx_hj.cli bench dataset --lanes 64 256 --parts physics labels --repeats 5 --json | tee "$OUT/split.jsonl"
-  # The same physics at 256 lanes while the view processes keep the GPU's GL busy.
-  timeout 130 python3 -P -m mjx_hj.cli bench render --task safe_grab --size 256 --views $six --workers 14 \
-      --batch 1024 --repeats 40 --multisamples 4 > "$OUT/render_beside.txt" 2>&1 &
-  render=$!; sleep 20
-  timeout 110 python3 -P -m mjx_hj.cli bench dataset --lanes 256 --parts physics --repeats 5 --json | tee "$OUT/split_beside_render.jsonl"
-  kill $render 2>/dev/null; wait $render 2>/dev/null; tail -3 "$OUT/render_beside.txt"
-  turns_build 230
+  # Session 22 (H200): the physics alone is 0.33-0.44 s an iteration at 256 lanes, with or
+  # without 14 view processes rendering beside it (so no GL contention), and session 19's
+  # 64-lane build iterated in about 0.36 s: nearly flat in the width, so the GPU step is
+  # latency-bound. Does it stay flat to 4096 lanes, and what do the labels and the build's
+  # own segment add at 1024? (Each width compiles on its own, rows print as they come.)
+  for lanes in 256 1024 4096; do
+    timeout 90 python3 -P -m mjx_hj.cli bench dataset --lanes $lanes --parts physics --warmup 2 --repeats 3 --json | tee -a "$OUT/split.jsonl"
+  done
+  timeout 90 python3 -P -m mjx_hj.cli bench dataset --lanes 1024 --parts labels --warmup 2 --repeats 3 --json | tee -a "$OUT/split.jsonl"
+  timeout 170 python3 -P -m mjx_hj.cli bench dataset --lanes 1024 --parts segment --warmup 2 --repeats 2 --json | tee -a "$OUT/split.jsonl"
   uptime ;;
 dataset_turns)
   # The short form of dataset_split (for a call with under 10 device minutes left): the physics
