@@ -38,13 +38,6 @@ source scripts/gpu_env.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 six=agentview,frontview,birdview,sideview,galleryview,wristview
-# A six-camera build of up to 500 trajectories whose physics and videos take turns on the GPU,
-# cut at $1 seconds; its log and a tenth of its progress lines.
-turns_build() {
-  ( time timeout "$1" python3 -P -m mjx_hj.cli dataset build --trajectories 500 --out /tmp/ds_turns --num-envs 256 \
-      --cameras ${six//,/ } --size 256 --workers 14 --video-turns turns ) > "$OUT/build_turns.log" 2>&1
-  grep -v "^dataset build \[" "$OUT/build_turns.log"; grep "^dataset build \[" "$OUT/build_turns.log" | awk 'NR % 10 == 0'
-}
 case $mode in
 sweep)
   timeout 540 bash scripts/gpu_gt_sweep.sh safe_grab /tmp/sg 240 sampling \
@@ -85,9 +78,10 @@ print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NV
 dataset_split)
   # Session 22 (H200): the physics alone is 0.33-0.44 s an iteration at 256 lanes, with or
   # without 14 view processes rendering beside it (so no GL contention), and session 19's
-  # 64-lane build iterated in about 0.36 s: nearly flat in the width, so the GPU step is
-  # latency-bound. Does it stay flat to 4096 lanes, and what do the labels and the build's
-  # own segment add at 1024? (Each width compiles on its own, rows print as they come.)
+  # 64-lane build iterated in about 0.36 s (derived from its rate): perhaps nearly flat in the
+  # width, a step bound by sequential work. How does it scale to 4096 lanes, and what do the
+  # labels and the build's own segment add at 1024? (Each width compiles on its own, rows
+  # print as they come.)
   for lanes in 256 1024 4096; do
     timeout 90 python3 -P -m mjx_hj.cli bench dataset --lanes $lanes --parts physics --warmup 2 --repeats 3 --json | tee -a "$OUT/split.jsonl"
   done
@@ -95,10 +89,14 @@ dataset_split)
   timeout 170 python3 -P -m mjx_hj.cli bench dataset --lanes 1024 --parts segment --warmup 2 --repeats 2 --json | tee -a "$OUT/split.jsonl"
   uptime ;;
 dataset_turns)
-  # The short form of dataset_split (for a call with under 10 device minutes left): the physics
-  # and labels alone at 256 lanes, then the turns build cut at 280 s.
+  # The build with `--video-turns turns` (the physics waits while the videos render): the physics
+  # and labels alone at 256 lanes, then a six-camera build of up to 500 trajectories cut at
+  # 280 s. Session 22 found no GL contention (dataset_split above), so this is no longer the
+  # expected fix; kept to measure the mode itself.
   timeout 110 python3 -P -m mjx_hj.cli bench dataset --lanes 256 --parts physics labels --repeats 5 --json | tee "$OUT/split.jsonl"
-  turns_build 280
+  ( time timeout 280 python3 -P -m mjx_hj.cli dataset build --trajectories 500 --out /tmp/ds_turns --num-envs 256 \
+      --cameras ${six//,/ } --size 256 --workers 14 --video-turns turns ) > "$OUT/build_turns.log" 2>&1
+  grep -v "^dataset build \[" "$OUT/build_turns.log"; grep "^dataset build \[" "$OUT/build_turns.log" | awk 'NR % 10 == 0'
   uptime ;;
 dataset_physics)
   # Session 20 (256 lanes, six cameras): the main process spent its time stepping (315 s
