@@ -10,9 +10,9 @@ mkdir -p .gpu_src/mjx_hj
 cp -r mjx_hj/* .gpu_src/mjx_hj/
 for room in envs train eval; do rm -rf .gpu_src/mjx_hj/$room; cp -r $room .gpu_src/mjx_hj/$room; done
 export MUJOCO_GL=egl PYTHONUNBUFFERED=1
-# imageio-ffmpeg's binary, carried apart from its wheel (scripts/gpu_wheels.sh)
-if [ -f .whl/ffmpeg.xz ]; then
-  python3 -c "import lzma, shutil, sys; shutil.copyfileobj(lzma.open('.whl/ffmpeg.xz'), open('/tmp/ffmpeg', 'wb'))" \
+# imageio-ffmpeg's binary, carried apart from its wheel by calls that write videos (scripts/gpu_wheels.sh)
+if [ -f .ffmpeg/ffmpeg.xz ]; then
+  python3 -c "import lzma, shutil, sys; shutil.copyfileobj(lzma.open('.ffmpeg/ffmpeg.xz'), open('/tmp/ffmpeg', 'wb'))" \
     && chmod +x /tmp/ffmpeg && export IMAGEIO_FFMPEG_EXE=/tmp/ffmpeg
 fi
 mjxhj() { python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys.argv[1:]))" "$@"; }
