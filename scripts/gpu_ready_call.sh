@@ -1,6 +1,10 @@
 #!/usr/bin/env bash
 # The next device calls, ready to run (each one `run` of at most 600 s; carry [".whl", ".gl"],
 # made here by scripts/gpu_wheels.sh). Results come back as tarballs under $OUT.
+# The modes that write videos (dataset, dataset_turns) also need .ffmpeg/, which does not fit
+# beside .whl and the repository in one call's 64 MiB: on a warm machine, first a call that
+# carries [".ffmpeg"] only (e.g. `true`; an ignored folder a call does not name stays there),
+# then the mode's call with [".whl", ".gl"].
 #   sweep: Safe Grab General from scratch with the exploration-noise spread (issue 16), twins'
 #          min vs mean, restart fraction 0.25, the shipped filter's sizes, 240 s of training
 #          (session 18: 300 s plus the 104 s compile left no time for the sweep's own

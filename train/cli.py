@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import os
+import sys
 import time
 import types
 import typing
@@ -177,20 +178,28 @@ def hardware_keys() -> dict[str, Any]:
     }
 
 
-def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sweep: int = 0) -> dict[str, Any]:
+def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sweep: int = 0,
+                  progress: typing.Callable[[str], None] | None = None) -> dict[str, Any]:
     """Gradient steps/s of the update alone, env and gradient steps/s of whole epochs, and
-    (``sweep = K > 0``) the epoch time of K vmapped variants against one."""
+    (``sweep = K > 0``) the epoch time of K vmapped variants against one. ``progress`` gets a
+    line as each figure is measured (each program compiles on its own: a run cut by a time
+    limit still says what it measured)."""
     from mjx_hj.train import loop
 
+    say = progress or (lambda line: None)
     compile_s, epoch_s, state, prog, hyper, gammas = _epoch_time(env, loop.population_for(env, config), repeats)
+    say(f"epoch: compile {compile_s:.1f} s, {epoch_s:.4f} s an epoch "
+        f"({config.grad_steps / epoch_s:,.0f} grad steps/s, {config.env_steps_per_epoch / epoch_s:,.0f} env steps/s)")
 
     # The two halves alone: grad_steps SAC-HJ updates on the (filled) buffer, and collection.
     learn = jax.jit(jax.vmap(prog.learn))
     learn_only = lambda s: s.replace(training=learn(s.training, s.buffer, gammas, hyper, s.key)[0])  # noqa: E731
     learn_s, state = best_time_s(learn_only, state, repeats)
+    say(f"update alone: {config.grad_steps / learn_s:,.1f} grad steps/s")
     collect = jax.jit(jax.vmap(lambda ms, hy: prog.collect(env, ms, hy, ms.key)[0]))
     collect_only = lambda s: s.replace(env_state=collect(s, hyper))  # noqa: E731
     collect_s, _ = best_time_s(collect_only, state, repeats)
+    say(f"collection alone: {config.env_steps_per_epoch / collect_s:,.0f} env steps/s")
     result = {
         "task": task,
         "batch_size": config.batch_size,
@@ -225,7 +234,8 @@ def run_bench(args: argparse.Namespace) -> int:
         buffer_capacity=args.buffer_capacity,
     )
     env = envs.make(task)
-    result = bench_learner(env, task, config, args.repeats, args.sweep)
+    result = bench_learner(env, task, config, args.repeats, args.sweep,
+                           progress=lambda line: print(f"bench learner {task}: {line}", file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(result))
         return 0
