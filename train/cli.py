@@ -188,32 +188,35 @@ def bench_learner(env: Env, task: str, config: TrainConfig, repeats: int = 3, sw
 
     say = progress or (lambda line: None)
     compile_s, epoch_s, state, prog, hyper, gammas = _epoch_time(env, loop.population_for(env, config), repeats)
+    epoch_grad_rate, epoch_env_rate = config.grad_steps / epoch_s, config.env_steps_per_epoch / epoch_s
     say(f"epoch: compile {compile_s:.1f} s, {epoch_s:.4f} s an epoch "
-        f"({config.grad_steps / epoch_s:,.0f} grad steps/s, {config.env_steps_per_epoch / epoch_s:,.0f} env steps/s)")
+        f"({epoch_grad_rate:,.0f} grad steps/s, {epoch_env_rate:,.0f} env steps/s)")
 
     # The two halves alone: grad_steps SAC-HJ updates on the (filled) buffer, and collection.
     learn = jax.jit(jax.vmap(prog.learn))
     learn_only = lambda s: s.replace(training=learn(s.training, s.buffer, gammas, hyper, s.key)[0])  # noqa: E731
     learn_s, state = best_time_s(learn_only, state, repeats)
-    say(f"update alone: {config.grad_steps / learn_s:,.1f} grad steps/s")
+    learn_grad_rate = config.grad_steps / learn_s
+    say(f"update alone: {learn_grad_rate:,.1f} grad steps/s")
     collect = jax.jit(jax.vmap(lambda ms, hy: prog.collect(env, ms, hy, ms.key)[0]))
     collect_only = lambda s: s.replace(env_state=collect(s, hyper))  # noqa: E731
     collect_s, _ = best_time_s(collect_only, state, repeats)
-    say(f"collection alone: {config.env_steps_per_epoch / collect_s:,.0f} env steps/s")
+    collect_env_rate = config.env_steps_per_epoch / collect_s
+    say(f"collection alone: {collect_env_rate:,.0f} env steps/s")
     result = {
         "task": task,
         "batch_size": config.batch_size,
         "mlp": f"{config.depth}x{config.hidden_size}",
         "obs_size": env.observation_size,
         "action_size": env.action_size,
-        "grad_steps_per_s": round(config.grad_steps / learn_s, 1),
+        "grad_steps_per_s": round(learn_grad_rate, 1),
         "num_envs": config.num_envs,
         "collect_steps": config.collect_steps,
         "grad_steps_per_epoch": config.grad_steps,
         "epoch_s": round(epoch_s, 4),
-        "training_env_steps_per_s": round(config.env_steps_per_epoch / epoch_s, 1),
-        "training_grad_steps_per_s": round(config.grad_steps / epoch_s, 1),
-        "collect_env_steps_per_s": round(config.env_steps_per_epoch / collect_s, 1),
+        "training_env_steps_per_s": round(epoch_env_rate, 1),
+        "training_grad_steps_per_s": round(epoch_grad_rate, 1),
+        "collect_env_steps_per_s": round(collect_env_rate, 1),
         "compile_s": round(compile_s, 2),
         "replay_buffer_bytes": int(sum(x.nbytes for x in jax.tree.leaves(state.buffer.data))),
         **hardware_keys(),
