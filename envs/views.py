@@ -302,7 +302,9 @@ def _worker_main(fd: int) -> None:
     renderer, buffers = None, {}
     try:
         try:
-            _, model_bytes, cameras, height, width, multisamples = conn.recv()
+            _, model_bytes, cameras, height, width, multisamples, niceness = conn.recv()
+            if niceness:
+                os.nice(niceness)
             model = pickle.loads(model_bytes)
             renderer = render.StateRenderer(multisamples=multisamples)
             render.require_renderer()
@@ -458,7 +460,9 @@ class ViewPool:
     most :data:`MAX_CHUNK`) to whichever worker is free, and images come back through one
     shared-memory buffer. The same state gives the same bytes whatever the worker count.
     ``multisamples`` is the anti-aliasing (default :data:`render.VIEW_MULTISAMPLES`, off: it
-    made CPU frames 2-2.5x dearer; ``None`` keeps the model's 4x, as videos have).
+    made CPU frames 2-2.5x dearer; ``None`` keeps the model's 4x, as videos have). ``niceness``
+    lowers the workers' CPU priority (``os.nice``), for callers whose own process is the
+    critical path (a dataset build's physics driver).
 
     A context manager: :meth:`close` (or leaving the ``with`` block, or a failed call) stops
     the workers and frees the buffer; a pool dropped without closing is closed when it is
@@ -473,6 +477,7 @@ class ViewPool:
         width: int = DEFAULT_SIZE,
         workers: int | None = None,
         multisamples: int | None = render.VIEW_MULTISAMPLES,
+        niceness: int = 0,
     ) -> None:
         self.model = model_of(model_or_env)
         self.cameras = camera_ids(self.model, cameras)
@@ -480,6 +485,7 @@ class ViewPool:
         self.height, self.width = _check_size(height, width)
         self.workers = _check_workers(workers)
         self.multisamples = multisamples
+        self.niceness = validation.integer("niceness", niceness, 0, 19)
         self.start_s = 0.0  # seconds the workers took to start (import, GL context, first frame)
         self._local: render.StateRenderer | None = None
         self._workers = _Workers()
@@ -498,7 +504,7 @@ class ViewPool:
     def _start(self) -> None:
         start = time.perf_counter()
         init = ("init", pickle.dumps(self.model), self.cameras, self.height, self.width,
-                self.multisamples)
+                self.multisamples, self.niceness)
         try:
             for _ in range(self.workers):
                 self._spawn(init)

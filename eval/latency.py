@@ -147,7 +147,7 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
 
         net = load_checkpoint(config.checkpoint)
         vl_step, vl_note, observer = vl_step_call(net)
-        note = "inside vl_step (the checkpoint's encoder; --encoder SPEC times an encoder alone)"
+        note = None  # inside vl_step: no row of its own (--encoder SPEC without --checkpoint times one alone)
         s = net.spec
         config = dataclasses.replace(config, obs_size=s.obs_size, action_size=s.action_size, hidden=s.hidden_size,
                                      depth=s.depth)
@@ -166,8 +166,8 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
     )
     env = make(config.task)
     state = jax.jit(env.reset)(jax.random.PRNGKey(2))
-    rows_spec = [
-        ("encoding", encoding, note),
+    rows_spec = [] if note is None and encoding is None else [("encoding", encoding, note)]
+    rows_spec += [
         ("critic", (jax.jit(lambda n, o, a: n.q(o, a)), (net, obs, a_nom)), "Q(z, a), twin min"),
         ("actor", (jax.jit(lambda n, o: n.mean_action(o)), (net, obs)), "actor mean action"),
         (

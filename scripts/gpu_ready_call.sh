@@ -17,25 +17,22 @@
 #          (131,072: whole shards), 20 epochs of 1000 gradient steps, main and probe evaluation
 #          (session 18, Safe Grab on an H200: latents 204 s, training ~20 s, main evaluation
 #          135 s; the probe did not fit in the call and ran on the CPU);
-#   bench: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512,
+#   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
 #          session 18's runs of 170 / 90 / 120 s on an H200 all ran out before printing, so
 #          each now has 260 s and the K = 8 sweep ratio has a call of its own (`bench_sweep`).
-#   dataset [N]: issue 14's GPU rate, N (default 200) trajectories with all six cameras at 256 x 256,
-#          raw and diagnostic videos, 14 view processes rendering and encoding while the
-#          physics steps; first the six views' render rate with and without the videos' 4x
-#          multisampling. Session 19 (H100, 64 lanes, 500 asked, cut at 480 s): 0.56, then
-#          0.67 trajectories/s with captions drawn once and x264 veryfast, at a load of only
-#          6-9 on 16 cores: not the host's CPU. Session 20 (H100, 256 lanes, cut at 400 s):
-#          GL on the NVIDIA driver, six views 2,287 frames/s with 4x multisampling (2,908
-#          without), 0.50 trajectories/s: physics-bound (BENCHMARKS.md); dataset_physics next.
-#   dataset_split: where the build's batched iteration goes on the GPU (`mjx-hj bench dataset`):
-#          the physics (env.step) alone at 256, 1024 and 4096 lanes (is the step's time flat in
-#          the width?), the labels and the build's own 16-iteration segment at 1024 lanes;
+#   dataset [N]: issue 14's GPU rate, N (default 500) trajectories with all six cameras at 256 x 256,
+#          raw and diagnostic videos, 15 niced view processes rendering and encoding while the
+#          physics steps on 512 lanes. Session 19 (H100, 64 lanes): 0.67 trajectories/s;
+#          session 20 (H100, 256 lanes): 0.50; session 24 (H200, 512 lanes, workers not yet
+#          niced, cut at 555 s): 1.06 after the compile, a 16-core host at load 17 (BENCHMARKS.md).
+#   dataset_split: the build's physics on the GPU (`mjx-hj bench dataset`): env.step alone at
+#          1024 and 4096 lanes (is the step's time flat in the width?), and at 1024 with 4
+#          solver iterations instead of 10 (does it follow the sequential work?);
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | bench | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | bench [256|512] | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -57,40 +54,35 @@ vl)
 bench)
   export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
-  ( time timeout 260 python3 -P -m mjx_hj.cli $b --hidden-size 256 --depth 3 ) 2>&1 | tee "$OUT/sg_256.txt"
-  ( time timeout 260 python3 -P -m mjx_hj.cli $b --hidden-size 512 --depth 4 ) 2>&1 | tee "$OUT/sg_512.txt"
+  [ "${2:-both}" = 512 ] || ( time timeout 260 python3 -P -m mjx_hj.cli $b --hidden-size 256 --depth 3 ) 2>&1 | tee "$OUT/sg_256.txt"
+  [ "${2:-both}" = 256 ] || ( time timeout 260 python3 -P -m mjx_hj.cli $b --hidden-size 512 --depth 4 ) 2>&1 | tee "$OUT/sg_512.txt"
   du -sh /tmp/jcc ;;
 bench_sweep)
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
   ( time timeout 540 python3 -P -m mjx_hj.cli $b --hidden-size 256 --depth 3 --sweep 8 ) 2>&1 | tee "$OUT/sg_256_sweep8.txt" ;;
 dataset)
-  n=${2:-200}
+  # Session 24 (H200): 512 lanes (the step costs about the same at 256-1024: dataset_split),
+  # 15 view workers niced below the physics driver (build.VIEW_WORKER_NICENESS), cut at 555 s.
+  n=${2:-500}
   nproc; python3 -c "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"
-  python3 -P -c "import mjx_hj, mujoco; c = mujoco.GLContext(64, 64); c.make_current(); from OpenGL import GL; \
-print('GL', GL.glGetString(GL.GL_VENDOR), GL.glGetString(GL.GL_RENDERER))"  # NVIDIA, not llvmpipe?
-  for m in 4 0; do
-    timeout 90 python3 -P -m mjx_hj.cli bench render --task safe_grab --size 256 --views $six --workers 14 \
-      --batch 1024 --repeats 2 --multisamples $m
-  done
-  ( time timeout 400 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs 256 \
-      --cameras ${six//,/ } --size 256 --workers 14 ) > "$OUT/build.log" 2>&1
-  grep -v "^dataset build \[" "$OUT/build.log"; grep "^dataset build \[" "$OUT/build.log" | awk 'NR % 10 == 0'
+  ( sleep 300; uptime; nvidia-smi --query-gpu=utilization.gpu --format=csv,noheader ) &
+  ( time timeout 555 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs 512 \
+      --cameras ${six//,/ } --size 256 --workers 15 ) > "$OUT/build.log" 2>&1
+  grep -v "^dataset build \[" "$OUT/build.log"; grep "^dataset build \[" "$OUT/build.log" | awk 'NR % 20 == 0'
   uptime
-  python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -12 "$OUT/card.md"
-  cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null
-  tar czf "$OUT/traj_000000.tgz" -C /tmp/ds/trajectories traj_000000 ;;
+  python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -30 "$OUT/card.md"
+  cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null ;;
 dataset_split)
   # Session 22 (H200): the physics alone is 0.33-0.44 s an iteration at 256 lanes, with or
   # without 14 view processes rendering beside it (so no GL contention), and session 19's
   # 64-lane build iterated in about 0.36 s (derived from its rate): perhaps nearly flat in the
-  # width, a step bound by sequential work. How does it scale to 4096 lanes, and what do the
-  # labels and the build's own segment add at 1024? (Each width compiles on its own, rows
-  # print as they come.)
-  for lanes in 256 1024 4096; do
-    timeout 90 python3 -P -m mjx_hj.cli bench dataset --lanes $lanes --parts physics --warmup 2 --repeats 3 --json | tee -a "$OUT/split.jsonl"
+  # width, a step bound by sequential work (solver and line-search while loops). Is it flat up
+  # to 4096 lanes, and does it follow the solver's iteration count (10 against 4 at 1024)?
+  # (Each row compiles on its own and prints as it comes.)
+  for lanes in 1024 4096; do
+    timeout 100 python3 -P -m mjx_hj.cli bench dataset --lanes $lanes --parts physics --warmup 2 --repeats 3 --json | tee -a "$OUT/split.jsonl"
   done
-  timeout 90 python3 -P -m mjx_hj.cli bench dataset --lanes 1024 --parts labels --warmup 2 --repeats 3 --json | tee -a "$OUT/split.jsonl"
-  timeout 170 python3 -P -m mjx_hj.cli bench dataset --lanes 1024 --parts segment --warmup 2 --repeats 2 --json | tee -a "$OUT/split.jsonl"
+  timeout 90 python3 -P -m mjx_hj.cli bench dataset --lanes 1024 --parts physics --solver-iterations 4 --warmup 2 --repeats 3 --json | tee -a "$OUT/split.jsonl"
   uptime ;;
 dataset_turns)
   # The build with `--video-turns turns` (the physics waits while the videos render): the physics

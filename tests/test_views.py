@@ -7,6 +7,7 @@ MJX function is compiled; one pool of two workers serves the module and is shut 
 import mjx_hj  # noqa: F401  (XLA flags and MUJOCO_GL before jax/mujoco)
 
 import json
+import os
 
 import mujoco
 import numpy as np
@@ -104,6 +105,17 @@ def test_a_dead_worker_fails_the_call_and_the_pool_reaps_every_worker(env, state
     assert pool.closed and process.poll() is not None
     with pytest.raises(ValueError, match="closed"):
         pool.render(states)
+
+
+def test_a_niced_pool_runs_its_workers_at_the_lower_priority_with_the_same_images(env, states, pool):
+    """``niceness`` (a dataset build's workers yield the CPU to its physics driver) lowers the
+    workers' priority and nothing else; out-of-range values are refused."""
+    with views.ViewPool(env, CAMERAS, SIZE, SIZE, workers=1, niceness=7) as niced:
+        worker = niced._workers.processes[0].pid
+        assert os.getpriority(os.PRIO_PROCESS, worker) == min(19, os.getpriority(os.PRIO_PROCESS, 0) + 7)
+        assert np.array_equal(niced.render(states), pool.render(states))
+    with pytest.raises(ValueError, match="niceness"):
+        views.ViewPool(env, CAMERAS, SIZE, SIZE, workers=1, niceness=25)
 
 
 def _video_paths(root, tag):

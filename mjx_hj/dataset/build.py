@@ -628,6 +628,10 @@ def check_config(out: Path, config: DatasetConfig) -> None:
 # physics never run at once (one GPU time-slices its GL and CUDA contexts).
 VIDEO_TURNS: tuple[str, ...] = ("overlap", "turns")
 TURN_BACKLOG = 4
+# The view workers run at a lower CPU priority than the build's own process: on the GPU its one
+# thread launches the physics' kernels (a step bound by host-side launches, not by the width),
+# and 15 workers rendering and encoding filled a 16-core host (load 17, session 24).
+VIEW_WORKER_NICENESS = 10
 
 
 def build(config: DatasetConfig, out: str | os.PathLike,
@@ -653,7 +657,8 @@ def build(config: DatasetConfig, out: str | os.PathLike,
         from mjx_hj.envs.views import ViewPool
 
         # the videos keep the model's anti-aliasing (multisamples None), as render_rollout's do
-        views = ViewPool(env.mj_model, config.cameras, config.size, config.size, workers=workers, multisamples=None)
+        views = ViewPool(env.mj_model, config.cameras, config.size, config.size, workers=workers,
+                         multisamples=None, niceness=VIEW_WORKER_NICENESS)
     tally = _Tally(config, progress, views)
     try:
         loop = _build_refill if config.rollout == "refill" else _build_chunked
