@@ -42,6 +42,11 @@ MAX_BUFFER_BYTES = 1 << 30
 SHM_DIR = "/dev/shm"
 START_TIMEOUT_S = 600.0  # a worker imports mjx_hj (jax) and makes its GL context
 STOP_TIMEOUT_S = 10.0
+# How the NVIDIA driver's GL waits for the GPU (each frame's read-back) in a worker, unless the
+# environment says otherwise: its default sched_yield loop spins a core; usleep does not. 15
+# workers rendering six views at 256 px on an H200 host: the same 2,700 frames/s, 29% less CPU
+# (session 24), CPU that a dataset build's encoders and physics driver need. Mesa ignores it.
+WORKER_ENVIRONMENT = {"__GL_YIELD": "USLEEP"}
 
 
 # ---- the arm in a camera's frame ------------------------------------------------------------
@@ -533,6 +538,7 @@ class ViewPool:
             process = subprocess.Popen(
                 [sys.executable, "-c", _WORKER_CODE, str(child_end.fileno()),
                  json.dumps(sys.path)],
+                env={**WORKER_ENVIRONMENT, **os.environ},
                 pass_fds=(child_end.fileno(),), stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL)  # stdout stays clean for --json; stderr shows
         except BaseException:

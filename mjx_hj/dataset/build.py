@@ -628,9 +628,9 @@ def check_config(out: Path, config: DatasetConfig) -> None:
 # physics never run at once (one GPU time-slices its GL and CUDA contexts).
 VIDEO_TURNS: tuple[str, ...] = ("overlap", "turns")
 TURN_BACKLOG = 4
-# The view workers run at a lower CPU priority than the build's own process: on the GPU its one
-# thread launches the physics' kernels (a step bound by host-side launches, not by the width),
-# and 15 workers rendering and encoding filled a 16-core host (load 17, session 24).
+# The view workers run at a lower CPU priority than the build's own process, whose one thread
+# drives the physics (on the GPU a step whose time is flat in the width: sequential work the
+# host launches): 15 workers rendering and encoding filled a 16-core host (load 17, session 24).
 VIEW_WORKER_NICENESS = 10
 
 
