@@ -16,7 +16,10 @@
 #          0.34 against as many more task-nominal rows), on 100k spread latents
 #          (131,072: whole shards), 20 epochs of 1000 gradient steps, main and probe evaluation
 #          (session 18, Safe Grab on an H200: latents 204 s, training ~20 s, main evaluation
-#          135 s; the probe did not fit in the call and ran on the CPU);
+#          135 s; the probe did not fit in the call and ran on the CPU). TRAIN_EXTRA in the
+#          environment reaches the training: next, TRAIN_EXTRA="--distill-from
+#          checkpoints/stack_blocks_3/general" ... vl stack_blocks_3 modality (session 24 on the
+#          CPU: distilled SR 0.24 / OC 0.56 against the HJ learner's 0 / 0.06 on the same latents);
 #   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
