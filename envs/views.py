@@ -44,7 +44,7 @@ START_TIMEOUT_S = 600.0  # a worker imports mjx_hj (jax) and makes its GL contex
 STOP_TIMEOUT_S = 10.0
 # How the NVIDIA driver's GL waits for the GPU (each frame's read-back) in a worker, unless the
 # environment says otherwise: its default sched_yield loop spins a core; usleep does not. 15
-# workers rendering six views at 256 px on an H200 host: the same 2,700 frames/s, 29% less CPU
+# workers rendering six views at 256 px on an H200 host: the same 2,700 frames/s, 26% less CPU
 # (session 24), CPU that a dataset build's encoders and physics driver need. Mesa ignores it.
 WORKER_ENVIRONMENT = {"__GL_YIELD": "USLEEP"}
 
