@@ -147,7 +147,6 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
 
         net = load_checkpoint(config.checkpoint)
         vl_step, vl_note, observer = vl_step_call(net)
-        note = None  # inside vl_step: no row of its own (--encoder SPEC without --checkpoint times one alone)
         s = net.spec
         config = dataclasses.replace(config, obs_size=s.obs_size, action_size=s.action_size, hidden=s.hidden_size,
                                      depth=s.depth)
@@ -166,7 +165,9 @@ def bench_filter(config: LatencyConfig) -> dict[str, Any]:
     )
     env = make(config.task)
     state = jax.jit(env.reset)(jax.random.PRNGKey(2))
-    rows_spec = [] if note is None and encoding is None else [("encoding", encoding, note)]
+    # A checkpoint's encoding is timed inside vl_step, so it gets no row of its own (0 would read
+    # as a measurement); GT has a 0 row, and --encoder SPEC times an encoder alone.
+    rows_spec = [("encoding", encoding, note)] if encoding is not None or config.checkpoint is None else []
     rows_spec += [
         ("critic", (jax.jit(lambda n, o, a: n.q(o, a)), (net, obs, a_nom)), "Q(z, a), twin min"),
         ("actor", (jax.jit(lambda n, o: n.mean_action(o)), (net, obs)), "actor mean action"),

@@ -68,9 +68,10 @@ dataset)
   # 15 view workers niced below the physics driver (build.VIEW_WORKER_NICENESS), cut at 555 s.
   n=${2:-500}
   nproc; python3 -c "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"
-  ( sleep 300; uptime; nvidia-smi --query-gpu=utilization.gpu --format=csv,noheader ) &
+  ( sleep 300; uptime; nvidia-smi --query-gpu=utilization.gpu --format=csv,noheader ) & monitor=$!
   ( time timeout 555 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs 512 \
       --cameras ${six//,/ } --size 256 --workers 15 ) > "$OUT/build.log" 2>&1
+  kill $monitor 2>/dev/null  # a build shorter than 300 s: no load line after the call's end
   grep -v "^dataset build \[" "$OUT/build.log"; grep "^dataset build \[" "$OUT/build.log" | awk 'NR % 20 == 0'
   uptime
   python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -30 "$OUT/card.md"
