@@ -26,8 +26,7 @@ from mjx_hj import shipped, validation
 from mjx_hj.envs import make
 from mjx_hj.envs.base import Env
 from mjx_hj.eval import protocols
-from mjx_hj.eval.rollout import EVAL_SEED, EvalResult, NominalPolicy, Policy, rollout
-from mjx_hj.eval.vl_rollout import VLFilteredPolicy
+from mjx_hj.eval.rollout import EVAL_SEED, EvalResult, Trajectory
 from mjx_hj.outputs import check_output_dir
 
 TASK = "safe_grab"
@@ -84,7 +83,11 @@ def _demo(args: argparse.Namespace, env: Env, trained, ckpt: Path, observer) -> 
         protocols.RowSpec(trained.spec.kind, safety.from_trained(trained, config), args.obs, observer),
     ]
     start = time.perf_counter()
-    rows = protocols.evaluate_rows(env, specs, scenes=args.scenes, seed=args.seed, task=TASK, log=print)
+    # The video's scene comes from these rollouts (their States kept: ~24 kB a step for Safe
+    # Grab), not from a second rollout of one scene, which would compile both programs again.
+    rows = protocols.evaluate_rows(
+        env, specs, scenes=args.scenes, seed=args.seed, task=TASK, log=print, keep_states=args.video
+    )
     results = protocols.assemble_results(
         TASK, env, rows, seed=args.seed, scenes=args.scenes, trained=trained, ckpt=str(ckpt)
     )
@@ -97,29 +100,31 @@ def _demo(args: argparse.Namespace, env: Env, trained, ckpt: Path, observer) -> 
         nominal, filtered = rows
         scene = _video_scene(nominal.result, filtered.result)
         path = write_side_by_side(
-            env, filtered.evaluation.policy, nominal.result.keys[scene : scene + 1],
-            Path(args.out) / f"demo_scene{scene}.mp4",
+            env, nominal.result.trajectory, filtered.result.trajectory, scene, Path(args.out) / f"demo_scene{scene}.mp4"
         )
         print(f"video: {path}")
     return 0
 
 
-def write_side_by_side(env: Env, policy: Policy | VLFilteredPolicy, keys: jax.Array, path: Path) -> Path:
-    """One scene, nominal (left) and filtered (right), captioned with the constraint."""
+def write_side_by_side(env: Env, nominal: Trajectory, filtered: Trajectory, scene: int, path: Path) -> Path:
+    """Scene ``scene`` of two evaluations' trajectories (rolled out with ``keep_states``),
+    nominal (left) and filtered (right), captioned with the constraint."""
     from mjx_hj import constraints
     from mjx_hj.envs import video
 
-    nom = rollout(env, NominalPolicy(env), keys, keep_states=True)
-    fil = protocols.rollout_policy(env, policy, keys, keep_states=True)
-    code = np.asarray(nom.states.obs[0, 0, -env.constraint_size :])
+    if nominal.states is None or filtered.states is None:
+        raise ValueError("write_side_by_side needs trajectories rolled out with keep_states=True")
+    code = np.asarray(nominal.states.obs[scene, 0, -env.constraint_size :])
     text = constraints.from_multi_hot(code, TASK).text()
     clips = []
-    for traj, label in ((nom, "nominal"), (fil, "filtered")):
-        n = int(np.asarray(traj.valid[0]).sum())
-        states = jax.tree_util.tree_map(lambda x: x[0, :n], traj.states)
-        collided = np.asarray(traj.h[0, :n]) < 0
+    for traj, label in ((nominal, "nominal"), (filtered, "filtered")):
+        n = int(np.asarray(traj.valid[scene]).sum())
+        states = jax.tree_util.tree_map(lambda x: x[scene, :n], traj.states)
+        collided = np.asarray(traj.h[scene, :n]) < 0
         captions = [[label, text] + (["COLLISION"] if c else []) for c in collided]
-        clips.append(video.rollout_frames(env, states, captions=captions, intervened=np.asarray(traj.intervened[0, :n])))
+        clips.append(video.rollout_frames(
+            env, states, captions=captions, intervened=np.asarray(traj.intervened[scene, :n])
+        ))
     video.write_mp4(video.side_by_side(clips[0], clips[1], ("nominal", "filtered")), path)
     return path
 

@@ -332,6 +332,7 @@ def evaluate_protocol(
     codes: jax.Array | None = None,
     batch_size: int | None = None,
     observer: Any = None,
+    keep_states: bool = False,
 ) -> ProtocolResult:
     """Evaluate the nominal (``safety_filter=None``) or a filter under ``protocol``.
 
@@ -346,7 +347,9 @@ def evaluate_protocol(
         raise ValueError(f"protocol {protocol!r} is not one of {list(PROTOCOLS)}")
     if protocol == "main":
         policy = policy_for(env, safety_filter, observer)
-        result = evaluate_policy(env, policy, seed=seed, scenes=scenes, codes=codes, batch_size=batch_size)
+        result = evaluate_policy(
+            env, policy, seed=seed, scenes=scenes, codes=codes, batch_size=batch_size, keep_states=keep_states
+        )
         return ProtocolResult(result.metrics.as_dict(), result, env, policy)
     if codes is not None:
         raise ValueError("the constraint protocol draws its own one-object constraints; give no codes")
@@ -357,7 +360,7 @@ def evaluate_protocol(
     results = {
         a: evaluate_policy(
             e, policy_for(e, safety_filter, observer), seed=seed, scenes=scenes, batch_size=batch_size,
-            filtered=filtered,
+            filtered=filtered, keep_states=keep_states,
         )
         for a, e in probes.items()
     }
@@ -457,14 +460,16 @@ def evaluate_rows(
     batch_size: int | None = None,
     task: str | None = None,
     log: Log = _silent,
+    keep_states: bool = False,
 ) -> list[RowResult]:
-    """Evaluate each row on the same scenes; ``log`` gets one line per row as it finishes."""
+    """Evaluate each row on the same scenes; ``log`` gets one line per row as it finishes.
+    ``keep_states``: each row's trajectory keeps its States (for videos of its scenes)."""
     rows = []
     for spec in specs:
         start = time.perf_counter()
         evaluation = evaluate_protocol(
             env, spec.safety_filter, protocol, scenes=scenes, seed=seed, codes=codes, batch_size=batch_size,
-            observer=spec.observer,
+            observer=spec.observer, keep_states=keep_states,
         )
         seconds = time.perf_counter() - start
         row = {"filter": spec.filter_kind, "selection": spec.selection, "obs": spec.obs, **evaluation.metrics}

@@ -269,17 +269,21 @@ def evaluate(
     codes: jax.Array | Sequence[Sequence[float]] | None = None,
     filtered: bool | None = None,
     batch_size: int | None = None,
+    keep_states: bool = False,
 ) -> EvalResult:
     """Roll ``policy`` out on scenes ``scene_keys(seed, scenes)`` and compute SR/CR/OC/IR.
 
     ``codes`` (``[scenes, C]`` or one ``[C]`` for all) overrides the env's sampled
     constraints; ``batch_size`` bounds how many scenes run at once (default: all).
     ``filtered`` defaults to "the policy is not the nominal" (the nominal's IR is ``None``).
+    ``keep_states``: the result's trajectory also holds every step's State (a video of a
+    scene then needs no second rollout, and no second compile).
     """
     if filtered is None:
         filtered = not isinstance(policy, NominalPolicy)
     return evaluate_batches(
-        make_rollout(env, policy), seed=seed, scenes=scenes, codes=codes, filtered=filtered, batch_size=batch_size
+        make_rollout(env, policy, keep_states=keep_states), seed=seed, scenes=scenes, codes=codes,
+        filtered=filtered, batch_size=batch_size,
     )
 
 

@@ -160,9 +160,10 @@ def evaluate_vl(
     codes: jax.Array | Sequence[Sequence[float]] | None = None,
     filtered: bool = True,
     batch_size: int | None = None,
+    keep_states: bool = False,
 ) -> EvalResult:
     """:func:`mjx_hj.eval.rollout.evaluate` for a VL filter: the same scenes, batches and metrics."""
     return evaluate_batches(
-        lambda k, c: vl_rollout(env, policy, k, c), seed=seed, scenes=scenes, codes=codes,
+        lambda k, c: vl_rollout(env, policy, k, c, keep_states=keep_states), seed=seed, scenes=scenes, codes=codes,
         filtered=filtered, batch_size=batch_size,
     )
