@@ -17,9 +17,10 @@
 #          (131,072: whole shards), 20 epochs of 1000 gradient steps, main and probe evaluation
 #          (session 18, Safe Grab on an H200: latents 204 s, training ~20 s, main evaluation
 #          135 s; the probe did not fit in the call and ran on the CPU). TRAIN_EXTRA in the
-#          environment reaches the training: next, TRAIN_EXTRA="--distill-from
-#          checkpoints/stack_blocks_3/general" ... vl stack_blocks_3 modality (session 24 on the
-#          CPU: distilled SR 0.24 / OC 0.56 against the HJ learner's 0 / 0.06 on the same latents);
+#          environment reaches the training: TRAIN_EXTRA="--distill-from
+#          checkpoints/TASK/general" distils the GT teacher (session 25: Stack Blocks-3 SR 0.48 /
+#          OC 0.84 in 546 s, shipped; Safe Wipe wiped 0.38 at CR 0.24 and probe CR 0.84, not
+#          shipped). Next: the same for stack_blocks_4 (CPU scale: OC 0.48 against 0.28);
 #   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
@@ -29,7 +30,8 @@
 #          raw and diagnostic videos, 15 niced view processes rendering and encoding while the
 #          physics steps on 512 lanes. Session 19 (H100, 64 lanes): 0.67 trajectories/s;
 #          session 20 (H100, 256 lanes): 0.50; session 24 (H200, 512 lanes, workers not yet
-#          niced, cut at 555 s): 1.06 after the compile, a 16-core host at load 17 (BENCHMARKS.md).
+#          niced, cut at 555 s): 1.06 after the compile, a 16-core host at load 17; session 25
+#          (niced, cut at 420 s): 1.12, load 10, the workers still the limit (BENCHMARKS.md).
 #   dataset_split: the build's physics on the GPU (`mjx-hj bench dataset`): env.step alone at
 #          1024 and 4096 lanes (is the step's time flat in the width?), and at 1024 with 4
 #          solver iterations instead of 10 (does it follow the sequential work?);
