@@ -223,7 +223,36 @@ def test_distillation_moves_the_critic_to_the_teacher(latents, env, tmp_path):
     fresh = student.replace(actor_params=actor_params, critic_params=critic_params)
     assert error(student) < 0.5 * error(fresh), (error(student), error(fresh))
     recorded = json.loads(read_spec(tmp_path / "d" / "filter").config_json)["offline"]["distill_from"]
-    assert recorded == {"path": os.path.abspath(TEACHER), "params_sha256": teacher.spec.params_sha256}
+    assert recorded == {"path": os.path.abspath(TEACHER), "params_sha256": teacher.spec.params_sha256,
+                        "expectile": 0.5}
+
+
+def test_the_distillation_expectile_is_the_lower_expectile_of_an_ambiguous_target():
+    """Where one student input stands for teacher values 0 and 1 alike (a latent that cannot
+    tell the two states apart), the loss's minimiser is tau (the tau-expectile of {0, 1}),
+    not the mean 0.5: tau < 0.5 errs low, on the side a safety threshold wants."""
+    from mjx_hj.train.distill import expectile_weight
+
+    np.testing.assert_allclose(expectile_weight(jnp.asarray([-1.0, 2.0]), 0.2), [1.6, 0.4])
+    np.testing.assert_allclose(expectile_weight(jnp.asarray([-1.0, 2.0]), 0.5), [1.0, 1.0])
+    targets = jnp.asarray([0.0, 1.0])
+
+    def loss(q, tau):
+        u = targets - q
+        return jnp.mean(expectile_weight(u, tau) * u ** 2)
+
+    for tau in (0.1, 0.25, 0.5):
+        q = jnp.asarray(0.5)
+        for _ in range(300):
+            q = q - 0.5 * jax.grad(loss)(q, tau)
+        assert abs(float(q) - tau) < 1e-3, (tau, float(q))
+
+
+def test_the_distillation_expectile_needs_a_teacher_and_a_value_in_the_open_interval(tmp_path):
+    with pytest.raises(ValueError, match="needs --distill-from"):
+        OfflineSource(str(tmp_path), distill_expectile=0.2)
+    with pytest.raises(ValueError, match=r"--distill-expectile 1.0 must lie in \(0, 1\)"):
+        OfflineSource(str(tmp_path), distill_from=str(TEACHER), distill_expectile=1.0)
 
 
 # --- rounds: fresh data collected with the current VL filter (mjx-hj latents --behaviour-filter) ---

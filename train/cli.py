@@ -37,7 +37,7 @@ from mjx_hj.train.config import TrainConfig
 
 SET_BY_NAMED_OPTIONS = ("task", "obs_mode", "filter_kind")  # --task / --obs / --filter
 BUILT_OBS_MODES = ("gt", "vl")  # of mjx_hj.trained.OBS_MODES, what --obs may choose for MJX tasks
-VL_OPTIONS = ("latents", "encoder", "pooling", "distill_from")  # train --obs vl only
+VL_OPTIONS = ("latents", "encoder", "pooling", "distill_from", "distill_expectile")  # train --obs vl only
 
 
 def _option_type(field: dataclasses.Field):
@@ -105,8 +105,9 @@ def offline_source(args: argparse.Namespace, config: TrainConfig):
         return None
     if args.latents is None:
         raise ValueError("--obs vl needs --latents DIR (a latent dataset of `mjx-hj latents`)")
+    given_expectile = {} if args.distill_expectile is None else {"distill_expectile": args.distill_expectile}
     return OfflineSource(args.latents, pooling=args.pooling or "mean", encoder=args.encoder,
-                         distill_from=args.distill_from)
+                         distill_from=args.distill_from, **given_expectile)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -299,6 +300,9 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
                                  "modality or token latents; attention needs token latents)")
             vl.add_argument("--distill-from", default=None, metavar="FILTER",
                             help="distil this GT General filter instead of SAC-HJ (a baseline)")
+            vl.add_argument("--distill-expectile", type=float, default=None, metavar="TAU",
+                            help="with --distill-from: the critic regresses this expectile of the teacher's "
+                                 "value (default 0.5, the squared error; below 0.5 errs on the safe side)")
             parser.add_argument("--stop-after", type=int, default=None, metavar="EPOCHS",
                                 help="end this call after that many epochs (checkpointed; --resume continues)")
         else:

@@ -36,13 +36,36 @@ def _teacher_policy(teacher: TrainedFilter, obs: jax.Array) -> tuple[jax.Array, 
     return teacher.spec.actor().apply(teacher.actor_params, obs)
 
 
-def make_distill_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
-    """The two distillation losses as closures over the student networks."""
+SQUARED_ERROR_EXPECTILE = 0.5  # the tau whose L_tau is the plain squared error (the default)
+
+
+def check_expectile(expectile: float) -> None:
+    """Raise ``ValueError`` unless ``expectile`` lies in the open interval (0, 1)."""
+    if not 0.0 < expectile < 1.0:
+        raise ValueError(f"--distill-expectile {expectile} must lie in (0, 1) "
+                         f"({SQUARED_ERROR_EXPECTILE}: squared error)")
+
+
+def expectile_weight(error: jax.Array, expectile: float) -> jax.Array:
+    """``2 |tau - 1(u < 0)|`` for ``u = target - q``: an overestimate (``u < 0``) weighs
+    ``2 (1 - tau)``, an underestimate ``2 tau``; ``tau = 0.5`` weighs both 1 (plain squared error)."""
+    return 2.0 * jnp.where(error < 0, 1.0 - expectile, expectile)
+
+
+def make_distill_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (),
+                        expectile: float = SQUARED_ERROR_EXPECTILE):
+    """The two distillation losses as closures over the student networks. ``expectile`` (tau in
+    (0, 1)) is the critic's regression expectile: 0.5 regresses the mean of ``Q_T`` given ``z``;
+    below 0.5 a lower expectile, for a student whose ``z`` cannot tell states apart that the
+    teacher's ``o`` can (the safe and the unsafe side of an obstacle's margin look alike): the
+    filter's threshold then errs on the safe side."""
+    check_expectile(expectile)
 
     def critic_loss(critic_params, batch: Any, key: jax.Array):
-        """Twin regression of the teacher's conservative value, on dataset and teacher actions::
+        """Twin expectile regression of the teacher's conservative value, on dataset and teacher actions::
 
-            L_Q = sum_i E[(Q_i(z, a) - Q_T(o, a))^2 + (Q_i(z, a_T) - Q_T(o, a_T))^2],
+            L_Q = sum_i E[L_tau(Q_T(o, a) - Q_i(z, a)) + L_tau(Q_T(o, a_T) - Q_i(z, a_T))],
+            L_tau(u) = 2 |tau - 1(u < 0)| u^2   (tau = 0.5: the squared error),
             a: the dataset's action, a_T ~ pi_T(. | o) (pass-through entries from a_nom),
             Q_T = min_j Q_T,j (the teacher's twin minimum, as its filter uses it).
 
@@ -54,7 +77,8 @@ def make_distill_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int
         actions = jnp.stack([t.action, teacher_action])  # [2, B, A]
         target = jax.lax.stop_gradient(teacher.q(batch.gt_obs, actions))  # [2, B]
         q = critic.apply(critic_params, t.obs, actions)  # [2, B, n_critics]
-        loss = jnp.sum(jnp.mean((q - target[..., None]) ** 2, axis=(0, 1)))
+        error = target[..., None] - q
+        loss = jnp.sum(jnp.mean(expectile_weight(error, expectile) * error ** 2, axis=(0, 1)))
         return loss, (q[0], target[0])
 
     def actor_loss(actor_params, batch: Any):
@@ -73,11 +97,12 @@ def make_distill_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int
     return critic_loss, actor_loss
 
 
-def make_distill_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = ()):
+def make_distill_update(actor: Actor, critic: TwinCritic, passthrough: tuple[int, ...] = (),
+                        expectile: float = SQUARED_ERROR_EXPECTILE):
     """One step with :func:`mjx_hj.train.sac_hj.make_update`'s signature and metrics: critic,
     then actor, then the target critics (kept, so the state is a plain ``TrainingState``);
     ``log alpha`` stays (no entropy term)."""
-    critic_loss, actor_loss = make_distill_losses(actor, critic, passthrough)
+    critic_loss, actor_loss = make_distill_losses(actor, critic, passthrough, expectile)
     critic_grad = jax.value_and_grad(critic_loss, has_aux=True)
     actor_grad = jax.value_and_grad(actor_loss)
 

@@ -57,6 +57,7 @@ from mjx_hj.networks import Actor, TwinCritic, mean_action
 from mjx_hj.safety_filter import pass_through
 from mjx_hj.train import loop
 from mjx_hj.train.config import Hyper, TrainConfig
+from mjx_hj.train.distill import SQUARED_ERROR_EXPECTILE, check_expectile, load_teacher, make_distill_update
 from mjx_hj.train.sac_hj import Transition, TrainingState, init_training_state, make_update
 from mjx_hj.trained import FilterSpec, TrainedFilter, VLSpec
 
@@ -76,9 +77,14 @@ class OfflineSource:
     pooling: str = "mean"  # the filter's pooling: mjx_hj.vl.pooling.POOLINGS
     encoder: str | None = None  # the encoder spec the caller expects (None: the latents' own)
     distill_from: str | None = None  # a GT General filter to distil (mjx_hj.train.distill)
+    distill_expectile: float = SQUARED_ERROR_EXPECTILE  # the distilled critic's regression expectile
 
     def __post_init__(self):
         from mjx_hj.vl.pooling import POOLINGS
+
+        check_expectile(self.distill_expectile)
+        if self.distill_expectile != SQUARED_ERROR_EXPECTILE and self.distill_from is None:
+            raise ValueError(f"--distill-expectile {self.distill_expectile} needs --distill-from (a teacher to regress)")
 
         if self.pooling not in POOLINGS:
             raise ValueError(f"--pooling {self.pooling!r} is not one of {list(POOLINGS)}")
@@ -334,6 +340,7 @@ class OfflineShape:
     input_shape: tuple[int, ...]
     network_pooling: str | None
     distill: FilterSpec | None  # the teacher's spec (distillation), else None
+    distill_expectile: float = SQUARED_ERROR_EXPECTILE  # distillation: the critic's regression expectile
 
 
 class OfflineProgram:
@@ -364,9 +371,7 @@ class OfflineProgram:
 
     def _make_update(self) -> Update:
         if self.shape.distill is not None:
-            from mjx_hj.train.distill import make_distill_update
-
-            return make_distill_update(self.actor, self.critic, self.passthrough)
+            return make_distill_update(self.actor, self.critic, self.passthrough, self.shape.distill_expectile)
         hj_update = make_update(self.actor, self.critic, self.passthrough, self.shape.objective)
         return lambda state, batch, gamma, hyper, key: hj_update(state, batch.transition, gamma, hyper, key)
 
@@ -490,8 +495,6 @@ def _check_config(config: TrainConfig) -> None:
 def _teacher(source: OfflineSource, env: Env, task: str) -> TrainedFilter | None:
     if source.distill_from is None:
         return None
-    from mjx_hj.train.distill import load_teacher
-
     return load_teacher(source.distill_from, env, task)
 
 
@@ -527,7 +530,7 @@ def train_offline(
     shape = OfflineShape(config.grad_steps, config.batch_size, config.hidden_size, config.depth,
                          loop.objective_of(env, config), tuple(table.z.shape[1:]),
                          "attention" if source.pooling == "attention" else None,
-                         None if teacher is None else teacher.spec)
+                         None if teacher is None else teacher.spec, source.distill_expectile)
     prog = program(env, shape, population.size)
     bound = BoundProgram(prog, device_data(table, env, teacher, prog.replicated),
                          jax.device_put(rows, prog.replicated), jax.device_put(counts, prog.replicated))
@@ -561,7 +564,8 @@ def train_offline(
         **record, "latents": _paths_record(source), "encoder": table.vl.encoder,
         "excluded": table.excluded, "rows": len(table), "valid_rows": int(table.valid.sum()),
         **({} if source.distill_from is None else {"distill_from": {
-            "path": os.path.abspath(source.distill_from), "params_sha256": teacher.spec.params_sha256}}),
+            "path": os.path.abspath(source.distill_from), "params_sha256": teacher.spec.params_sha256,
+            "expectile": source.distill_expectile}}),
     }}, indent=1, sort_keys=True)
     trained = loop.trained_filter(env, result, member=0 if config.filter_kind == "general" else None,
                                   spec={"obs_size": table.vl.pooled_width, "vl": table.vl, "config_json": config_json})
@@ -589,4 +593,6 @@ def source_record(source: OfflineSource, table: LatentTable, teacher: TrainedFil
         "pooling": source.pooling,
         "vl": dataclasses.asdict(table.vl),
         "distill_teacher_sha256": None if teacher is None else teacher.spec.params_sha256,
+        # Only where it differs from the squared error, so earlier distillation runs still resume.
+        **({} if source.distill_expectile == SQUARED_ERROR_EXPECTILE else {"distill_expectile": source.distill_expectile}),
     }))
