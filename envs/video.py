@@ -12,7 +12,10 @@ or, for one rollout, ``rollout_to_mp4(env, states, "rollout.mp4", captions=text)
 
 from __future__ import annotations
 
+import functools
+import math
 import os
+import threading
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -114,7 +117,11 @@ def write_camera_videos(
 
 def default_font(height: int) -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
     """PIL's default font at a size readable on a frame ``height`` pixels tall."""
-    return ImageFont.load_default(size=max(10, round(height / 18)))
+    return ImageFont.load_default(size=_default_size(height))
+
+
+def _default_size(height: int) -> int:
+    return max(10, round(height / 18))
 
 
 def _line_height(font: ImageFont.ImageFont | ImageFont.FreeTypeFont) -> int:
@@ -180,52 +187,203 @@ def overlay_text(
     flags = flags.reshape(-1)
     if flags.shape[0] != count:
         raise ValueError(f"got {flags.shape[0]} intervention flags for {count} frames")
-    font = ImageFont.load_default(size=font_size) if font_size else default_font(height)
-    step = _line_height(font)
+    typeset = _typesetter(font_size if font_size else _default_size(height))  # default_font's
+    step = typeset.step
     border = max(2, height // 40)
     out = stack.copy()
     max_text_width = width - 2 * border - 6
     for t in range(count):
-        lines[t] = _wrap(lines[t], font, max_text_width)
+        lines[t] = typeset.wrap(lines[t], max_text_width)
         if not (lines[t] or flags[t]):
             continue
         # Only the rows the band and its text reach are drawn; a flagged frame's border takes all.
         rows = height if flags[t] else min(height, (len(lines[t]) + 1) * step + border + 2)
-        layers = _caption_layers(lines[t], bool(flags[t]), font, step, border, rows, width, height)
-        reach = np.flatnonzero(np.any([alpha > 0 for alpha, _ in layers], axis=(0, 1)))
-        if not reach.size:
-            continue
-        cols = int(reach[-1]) + 1
-        region = out[t, :, :rows, :cols].astype(np.float32)
-        for alpha, colour in layers:
-            a = alpha[:, :cols, None]
-            region = region * (1.0 - a) + np.asarray(colour, np.float32) * a
-        out[t, :, :rows, :cols] = np.clip(np.rint(region), 0, 255).astype(np.uint8)
+        scale, offset, rectangles = _caption_map(typeset, lines[t], bool(flags[t]), border, rows, width, height)
+        for r0, r1, c0, c1 in rectangles:
+            # All views at once, in 16 bits: out = (x * scale + offset) >> 8 (see _fixed_point).
+            region = out[t, :, r0:r1, c0:c1]
+            mixed = np.multiply(region, scale[r0:r1, c0:c1], dtype=np.uint16)
+            mixed += offset[r0:r1, c0:c1]
+            np.right_shift(mixed, 8, out=region, casting="unsafe")
     return out if views else out[:, 0]
 
 
-def _caption_layers(lines: list[str], flagged: bool, font: ImageFont.ImageFont | ImageFont.FreeTypeFont,
-                    step: int, border: int, rows: int, width: int, height: int) -> list[tuple[np.ndarray, tuple]]:
-    """One frame's caption as (coverage [rows, width] in 0..1, colour) layers, blended in order:
-    the translucent band, the white text, then (flagged) the red border and line."""
+# The caption's per-pixel map x -> x * keep + colour is applied in 16-bit fixed point, 8 bits
+# after the point: within 1 of the float blend, at half the bytes (and twice the lanes) of
+# float32.
+_ONE = 256
+# Lines (per font size) whose wrapping, length and glyph mask a typesetter remembers; past
+# this it starts afresh (a dataset build's captions repeat: steps, grasps, distances).
+_CACHE_LINES = 4096
+_typesetters = threading.local()
+
+
+def _typesetter(size: int) -> _Typesetter:
+    """This thread's typesetter for PIL's default font at ``size`` (fonts are not shared across threads)."""
+    by_size = _typesetters.__dict__.setdefault("by_size", {})
+    if size not in by_size:
+        by_size[size] = _Typesetter(size)
+    return by_size[size]
+
+
+def _forget_typesetters() -> None:
+    """Drop this thread's typesetters and what they remember (benchmarks of cold captions)."""
+    _typesetters.__dict__.clear()
+
+
+class _Typesetter:
+    """PIL's default font at one size, with what overlay_text measures and draws of each line
+    remembered: its wrapping, its length and its glyphs' coverage. A line's glyphs, drawn at an
+    integer position, are the same wherever they go, so they are drawn once and pasted."""
+
+    def __init__(self, size: int):
+        self.font = ImageFont.load_default(size=size)
+        self.step = _line_height(self.font)
+        self._measure = ImageDraw.Draw(Image.new("L", (1, 1)))
+        self._wrapped: dict[tuple[str, float], list[str]] = {}
+        self._lengths: dict[str, float] = {}
+        self._glyphs: dict[str, tuple[Image.Image, int, int] | None] = {}
+        self._red: dict[tuple[int, int, int], np.ndarray] = {}
+
+    def _room(self, cache: dict) -> dict:
+        if len(cache) >= _CACHE_LINES:
+            cache.clear()
+        return cache
+
+    def wrap(self, lines: list[str], max_width: float) -> list[str]:
+        """:func:`_wrap` of ``lines``, line by line."""
+        out = []
+        for line in lines:
+            wrapped = self._wrapped.get((line, max_width))
+            if wrapped is None:
+                # A line that fits whole is kept whole (its word-prefixes are no longer than it),
+                # unless it starts with a space (_wrap drops those).
+                fits = not line.startswith(" ") and self.length(line) <= max_width
+                wrapped = [line] if fits else _wrap([line], self.font, max_width)
+                self._room(self._wrapped)[line, max_width] = wrapped
+            out.extend(wrapped)
+        return out
+
+    def length(self, line: str) -> float:
+        """``font.getlength`` of ``line`` (which ``ImageDraw.textlength`` on an "L" image is)."""
+        length = self._lengths.get(line)
+        if length is None:
+            length = self._room(self._lengths)[line] = self.font.getlength(line)
+        return length
+
+    def text_length(self, line: str) -> float:
+        """``ImageDraw.textlength`` of ``line`` on an "L" image (which refuses multiline text)."""
+        return self._measure.textlength(line, font=self.font) if "\n" in line else self.length(line)
+
+    def glyphs(self, line: str) -> tuple[Image.Image, int, int] | None:
+        """(coverage, dx, dy): ``ImageDraw.text`` of ``line`` at (x, y) sets ``coverage`` (an
+        "L" image, its box of non-zero pixels) at (x + dx, y + dy); None: it draws nothing."""
+        if line in self._glyphs:
+            return self._glyphs[line]
+        pad = getattr(self.font, "size", 10) + 4
+        while True:  # drawn with a margin around it, a wider one should a glyph reach its edge
+            size = (math.ceil(self.length(line)) + 2 * pad, self.step + 2 * pad)
+            scratch = Image.new("L", size, 0)
+            ImageDraw.Draw(scratch).text((pad, pad), line, fill=255, font=self.font)
+            box = scratch.getbbox()
+            if box is None or (box[0] > 0 and box[1] > 0 and box[2] < size[0] and box[3] < size[1]):
+                break
+            pad *= 4
+        glyphs = None if box is None else (scratch.crop(box), box[0] - pad, box[1] - pad)
+        self._room(self._glyphs)[line] = glyphs
+        return glyphs
+
+    def red(self, width: int, height: int, border: int) -> np.ndarray:
+        """Coverage uint8 [height, width] of a flagged frame's red border and "FILTER ACTIVE"."""
+        key = (width, height, border)
+        if key not in self._red:
+            red = Image.new("L", (width, height), 0)
+            draw_red = ImageDraw.Draw(red)
+            draw_red.rectangle((0, 0, width - 1, height - 1), outline=255, width=border)
+            draw_red.text((border + 2, height - self.step - border), FILTER_ACTIVE, fill=255, font=self.font)
+            self._red[key] = np.asarray(red)
+        return self._red[key]
+
+
+def _caption_map(typeset: _Typesetter, lines: list[str], flagged: bool, border: int, rows: int, width: int,
+                 height: int) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int, int, int]]]:
+    """One frame's caption as a per-pixel map ``x -> (x * scale + offset) >> 8`` (uint16
+    [r, c, 3] each) of its top-left ``r x c`` pixels, and rectangles (r0, r1, c0, c1) within
+    them that hold every pixel it changes. Its layers, blended in order: the translucent band
+    (black), the text (white), then (flagged) the red border and line; each is ``x -> x (1 - a)
+    + colour a`` for coverage ``a``, so together ``x -> x prod(1 - a) + composited colour``."""
     band, text = Image.new("L", (width, rows), 0), Image.new("L", (width, rows), 0)
-    draw_band, draw_text = ImageDraw.Draw(band), ImageDraw.Draw(text)
+    draw_band = ImageDraw.Draw(band)
     if lines:
-        text_width = max(draw_band.textlength(line, font=font) for line in lines)
-        draw_band.rectangle((0, 0, text_width + 2 * border + 4, len(lines) * step + border + 2), fill=140)
+        text_width = max(typeset.text_length(line) for line in lines)
+        draw_band.rectangle((0, 0, text_width + 2 * border + 4, len(lines) * typeset.step + border + 2), fill=140)
     if flagged:
-        draw_band.rectangle((0, height - step - border - 2,
-                             draw_band.textlength(FILTER_ACTIVE, font=font) + 2 * border + 4, height), fill=140)
+        draw_band.rectangle((0, height - typeset.step - border - 2,
+                             typeset.text_length(FILTER_ACTIVE) + 2 * border + 4, height), fill=140)
     for i, line in enumerate(lines):
-        draw_text.text((border + 2, border + i * step), line, fill=255, font=font)
-    layers = [(np.asarray(band, np.float32) / 255.0, (0, 0, 0)), (np.asarray(text, np.float32) / 255.0, _WHITE)]
-    if flagged:
-        red = Image.new("L", (width, rows), 0)
-        draw_red = ImageDraw.Draw(red)
-        draw_red.rectangle((0, 0, width - 1, height - 1), outline=255, width=border)
-        draw_red.text((border + 2, height - step - border), FILTER_ACTIVE, fill=255, font=font)
-        layers.append((np.asarray(red, np.float32) / 255.0, _RED))
-    return layers
+        glyphs = typeset.glyphs(line)
+        if glyphs is not None:  # as ImageDraw.text((border + 2, border + i * step), line) draws it
+            coverage, dx, dy = glyphs
+            x, y = border + 2 + dx, border + i * typeset.step + dy
+            text.paste(255, (x, y, x + coverage.width, y + coverage.height), coverage)
+    band_a, text_a = np.asarray(band), np.asarray(text)
+    red_a = typeset.red(width, height, border)[:rows] if flagged else None
+    covered = band_a | text_a if red_a is None else band_a | text_a | red_a
+    reach_rows, reach_cols = np.flatnonzero(covered.any(1)), np.flatnonzero(covered.any(0))
+    if not reach_rows.size:
+        return np.zeros((0, 0, 3), np.uint16), np.zeros((0, 0, 3), np.uint16), []
+    r, c = int(reach_rows[-1]) + 1, int(reach_cols[-1]) + 1
+    band_a, text_a = band_a[:r, :c], text_a[:r, :c]
+    if red_a is None:  # the band and the text: tabulated (see _blend_tables)
+        index = (band_a.astype(np.uint16) << 8) | text_a
+        scale, offset = (_channels(np.take(table, index)) for table in _blend_tables())
+        return scale, offset, [(0, r, 0, c)]
+    red_a = red_a[:r, :c] / np.float32(255)
+    keep = (1.0 - band_a / np.float32(255)) * (1.0 - text_a / np.float32(255)) * (1.0 - red_a)
+    colour = (text_a * (1.0 - red_a))[..., None] + red_a[..., None] * np.asarray(_RED, np.float32)
+    scale, offset = _fixed_point(_channels(keep), colour)
+    return scale, offset, _rectangles(covered[:r, :c] > 0)
+
+
+def _fixed_point(keep: np.ndarray, colour: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x -> x keep + colour`` (float) as ``x -> (x scale + offset) >> 8`` (uint16), rounded to
+    nearest (the + 128 is folded into ``offset``); at most 255 x 256 + 255 for x <= 255, so the
+    sum stays within 16 bits (and the result within 0..255)."""
+    scale = np.rint(keep * _ONE)
+    offset = np.minimum(np.rint(colour * _ONE) + _ONE // 2, 255 * _ONE + _ONE - 1 - 255 * scale)
+    return scale.astype(np.uint16), offset.astype(np.uint16)
+
+
+@functools.cache
+def _blend_tables() -> tuple[np.ndarray, np.ndarray]:
+    """(scale, offset) uint16 [256 * 256] of the band and the text alone, at ``256 band + text``
+    (their coverage): ``x -> x (1 - band / 255) (1 - text / 255) + 255 (text / 255)``."""
+    band = np.arange(256, dtype=np.float32)[:, None] / np.float32(255)
+    text = np.arange(256, dtype=np.float32)[None, :] / np.float32(255)
+    scale, offset = _fixed_point((1.0 - band) * (1.0 - text), np.broadcast_to(255 * text, (256, 256)))
+    return scale.reshape(-1), offset.reshape(-1)
+
+
+def _channels(values: np.ndarray) -> np.ndarray:
+    """[r, c] -> [r, c, 3], each value for the 3 channels of its pixel (a contiguous copy: a
+    stride-0 channel axis would make every view's blend run 3 pixels at a time)."""
+    out = np.empty(values.shape + (3,), values.dtype)
+    out[..., 0] = out[..., 1] = out[..., 2] = values
+    return out
+
+
+def _rectangles(covered: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Rectangles (r0, r1, c0, c1) holding every True of ``covered`` (bool [rows, cols]) and
+    few False: rows alike are taken together, and each group's runs of columns apart (a
+    flagged frame's border is two thin strips down its sides)."""
+    rows = covered.shape[0]
+    packed = np.packbits(covered, axis=1)
+    starts = np.flatnonzero(np.concatenate([[True], np.any(packed[1:] != packed[:-1], axis=1)]))
+    out = []
+    for r0, r1 in zip(starts, [*starts[1:], rows]):
+        edges = np.flatnonzero(np.diff(covered[r0], prepend=False, append=False))
+        out.extend((int(r0), int(r1), int(c0), int(c1)) for c0, c1 in zip(edges[::2], edges[1::2]))
+    return out
 
 
 def _pad_video(frames: np.ndarray, count: int, height: int) -> np.ndarray:

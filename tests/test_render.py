@@ -211,6 +211,23 @@ def test_overlay_text_on_views_draws_each_caption_once_for_all_views():
     np.testing.assert_array_equal(out[0, :, HEIGHT // 2:], views[0, :, HEIGHT // 2:])
 
 
+def test_overlay_text_blends_band_text_and_border_by_their_opacity():
+    """On a flat colour: the band darkens by its opacity (140/255 toward black) to within 1,
+    the text is white, pixels away from the caption keep their colour, and a filtered step's
+    border is the filter red."""
+    colour = np.array([200, 100, 51])
+    views = np.broadcast_to(colour.astype(np.uint8), (2, 2, HEIGHT, WIDTH, 3)).copy()
+    out = video.overlay_text(views, ["grasp: none", "*milk box: 12.3 cm"], intervened=[False, True]).astype(int)
+    band = colour * (1 - 140 / 255)
+    assert np.abs(out[0, :, 0, 0] - band).max() <= 1  # the band's top-left corner, left of the text
+    assert (out[0, :, :30, :60].min(axis=-1) >= 240).any()  # the text's core: white on every channel
+    np.testing.assert_array_equal(out[0, :, HEIGHT // 2:], views[0, :, HEIGHT // 2:])  # below the band
+    np.testing.assert_array_equal(out[:, :, HEIGHT // 2, WIDTH - 20], views[:, :, HEIGHT // 2, WIDTH - 20])
+    for row, col in ((0, 0), (HEIGHT - 1, WIDTH - 1), (HEIGHT // 2, 0)):
+        assert np.abs(out[1, :, row, col] - np.array(video._RED)).max() <= 1  # the red border on the filtered step
+    np.testing.assert_array_equal(out[:, 0], out[:, 1])  # the views alike
+
+
 def test_rollout_to_mp4_for_an_mjx_env(env, rollout, tmp_path):
     intervened = np.arange(12) % 3 == 0
     path = video.rollout_to_mp4(env, rollout, tmp_path / "rollout.mp4", camera="wristview",
