@@ -20,7 +20,14 @@
 #          environment reaches the training: TRAIN_EXTRA="--distill-from
 #          checkpoints/TASK/general" distils the GT teacher (session 25: Stack Blocks-3 SR 0.48 /
 #          OC 0.84 in 546 s, shipped; Safe Wipe wiped 0.38 at CR 0.24 and probe CR 0.84, not
-#          shipped). Next: the same for stack_blocks_4 (CPU scale: OC 0.48 against 0.28);
+#          shipped; session 26: Stack Blocks-4 SR 0.06 / OC 0.70 in 517 s, shipped);
+#   distill TASK TAUS: the VL pipeline of TASK (modality pooling) distilling checkpoints/TASK/general
+#          once per critic expectile in TAUS (comma-separated, e.g. 0.2,0.5: `--distill-expectile`,
+#          session 26) on one latent build (each training ~45 s), then the main evaluations in
+#          TAUS's order while the call lasts (likely one; see EVAL_S in gpu_vl_pipeline.sh); the
+#          filters come back and the CPU evaluates the rest and the probes. Not yet run; next:
+#          `distill safe_grab 0.2,0.5` (GPU-scale Safe Grab distillation; at CPU scale tau 0.2
+#          did not lower CR);
 #   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
@@ -37,7 +44,7 @@
 #          solver iterations instead of 10 (does it follow the sequential work?);
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | bench [256|512] | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | bench [256|512] | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -56,6 +63,12 @@ vl)
   task=${2:-safe_grab}; pooling=${3:-mean}
   POOLING=$pooling REACH=${4:-} LATENTS_EXTRA="--exploration-noise-spread 1" timeout 560 bash scripts/gpu_vl_pipeline.sh "$task" 100000 20 "/tmp/vl_$task"
   tar czf "$OUT/vl_${task}_$pooling.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp "vl_$task" ;;
+distill)
+  [ $# -ge 3 ] || { echo "usage: bash scripts/gpu_ready_call.sh distill TASK TAUS (e.g. safe_grab 0.2,0.5)" >&2; exit 2; }
+  task=$2
+  EXPECTILES=$3 POOLING=modality TRAIN_EXTRA="--distill-from checkpoints/$task/general" LATENTS_EXTRA="--exploration-noise-spread 1" \
+    DEADLINE_S=540 timeout 560 bash scripts/gpu_vl_pipeline.sh "$task" 100000 20 "/tmp/vl_$task"
+  tar czf "$OUT/distill_$task.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp "vl_$task" ;;
 bench)
   export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
@@ -110,6 +123,6 @@ dataset_physics)
         --num-envs $lanes --cameras ) > "$OUT/physics_$lanes.log" 2>&1
     grep -v "^dataset build \[" "$OUT/physics_$lanes.log"; grep "^dataset build \[" "$OUT/physics_$lanes.log" | tail -2
   done ;;
-*) echo "unknown mode $mode: expected sweep, vl, bench, bench_sweep, dataset, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
+*) echo "unknown mode $mode: expected sweep, vl, distill, bench, bench_sweep, dataset, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
 esac
 ls -la "$OUT"

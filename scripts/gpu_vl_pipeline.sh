@@ -6,9 +6,15 @@
 #     [REACH=N] bash scripts/gpu_vl_pipeline.sh TASK TRANSITIONS EPOCHS OUTDIR [SUITE]
 # REACH=N (avoid tasks) adds N latent transitions whose nominal is the probe's reach at an object
 # drawn per episode (`mjx-hj latents --nominal reach`, seed 1), trained on with the main set.
+# EXPECTILES=0.5,0.2,... (with TRAIN_EXTRA="--distill-from ..."): one distilled filter per
+# expectile (`--distill-expectile`) on the same latents, in OUTDIR/train_tau<T>, then each one's
+# main evaluation in turn, in the order given, while the call's time lasts: one starts only if
+# EVAL_S (default 230: a 50-scene evaluation took 107-226 s on these GPUs) remain before DEADLINE_S
+# (default 540) after the start; no probe (the CPU evaluates the filters that come back).
 set -uo pipefail
 task=$1; transitions=$2; epochs=$3; out=$4; suite=${5:-}; pooling=${POOLING:-mean}
-mjxhj() { python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys.argv[1:]))" "$@"; }
+MJXHJ=(python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys.argv[1:]))")
+mjxhj() { "${MJXHJ[@]}" "$@"; }  # (timeout takes the array: it cannot run a shell function)
 mkdir -p "$out"
 t0=$(date +%s)
 mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "$transitions" --num-envs 512 \
@@ -21,15 +27,32 @@ if [ -n "${REACH:-}" ]; then
   sets="$sets /tmp/lat_${task}_reach"
 fi
 t1=$(date +%s)
-mjxhj train --task "$task" --obs vl --latents $sets --pooling "$pooling" --filter general --out "$out/train" \
-  --epochs "$epochs" --grad-steps 1000 --batch-size 1024 --hidden-size 256 --depth 3 --storage-dtype float16 ${TRAIN_EXTRA:-} --quiet 2>&1 | tail -8 | tee "$out/train.log"
-t2=$(date +%s)
-mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --scenes 50 --out "$out/eval_main" 2>&1 | tail -12
-if [ "$task" = safe_grab ] || [ "$task" = safe_wipe ]; then
-  mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --protocol constraint --scenes 50 --out "$out/eval_constraint" 2>&1 | tail -6
-fi
-if [ -n "$suite" ]; then
-  mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --suite "$suite" --scenes 50 --out "$out/eval_$suite" 2>&1 | tail -6
+# train_vl NAME [OPTION ...]: the VL filter of this recipe into $out/NAME, its log's tail in $out/NAME.log
+train_vl() {
+  local name=$1; shift
+  mjxhj train --task "$task" --obs vl --latents $sets --pooling "$pooling" --filter general --out "$out/$name" \
+    --epochs "$epochs" --grad-steps 1000 --batch-size 1024 --hidden-size 256 --depth 3 --storage-dtype float16 \
+    ${TRAIN_EXTRA:-} "$@" --quiet 2>&1 | tail -8 | tee "$out/$name.log"
+}
+if [ -n "${EXPECTILES:-}" ]; then
+  for tau in ${EXPECTILES//,/ }; do train_vl "train_tau$tau" --distill-expectile "$tau"; done
+  t2=$(date +%s)
+  for tau in ${EXPECTILES//,/ }; do
+    left=$(( ${DEADLINE_S:-540} - ($(date +%s) - t0) ))
+    [ "$left" -ge "${EVAL_S:-230}" ] || { echo "tau $tau: ${left} s left, under EVAL_S; its evaluation is the CPU's"; continue; }
+    timeout "$left" "${MJXHJ[@]}" eval --task "$task" --obs vl --ckpt "$out/train_tau$tau/filter" --scenes 50 \
+      --out "$out/eval_main_tau$tau" 2>&1 | tail -4
+  done
+else
+  train_vl train
+  t2=$(date +%s)
+  mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --scenes 50 --out "$out/eval_main" 2>&1 | tail -12
+  if [ "$task" = safe_grab ] || [ "$task" = safe_wipe ]; then
+    mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --protocol constraint --scenes 50 --out "$out/eval_constraint" 2>&1 | tail -6
+  fi
+  if [ -n "$suite" ]; then
+    mjxhj eval --task "$task" --obs vl --ckpt "$out/train/filter" --suite "$suite" --scenes 50 --out "$out/eval_$suite" 2>&1 | tail -6
+  fi
 fi
 t3=$(date +%s)
 echo "wall: latents $((t1-t0)) s, train $((t2-t1)) s, eval $((t3-t2)) s, total $((t3-t0)) s" | tee "$out/wall.txt"
