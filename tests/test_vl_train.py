@@ -23,6 +23,7 @@ import pytest
 
 from mjx_hj import envs
 from mjx_hj.cli import main
+from mjx_hj.train.checkpoint import CheckpointError
 from mjx_hj.train.config import TrainConfig
 from mjx_hj.train.offline import OfflineSource, check_source, load_table, train_offline
 from mjx_hj.trained import check_encoder, init_params, load, read_spec
@@ -225,6 +226,16 @@ def test_distillation_moves_the_critic_to_the_teacher(latents, env, tmp_path):
     recorded = json.loads(read_spec(tmp_path / "d" / "filter").config_json)["offline"]["distill_from"]
     assert recorded == {"path": os.path.abspath(TEACHER), "params_sha256": teacher.spec.params_sha256,
                         "expectile": 0.5}
+
+
+def test_a_distillation_resumes_only_with_its_own_expectile(latents, env, tmp_path):
+    out = tmp_path / "d"
+    tokens = str(latents / "tokens")
+    train_offline(env, config(), OfflineSource(tokens, distill_from=str(TEACHER)), out_dir=out,
+                  progress=False, stop_after=1)
+    other = OfflineSource(tokens, distill_from=str(TEACHER), distill_expectile=0.2)
+    with pytest.raises(CheckpointError, match="belongs to a different run.*distill_expectile"):
+        train_offline(env, config(), other, out_dir=out, resume=True, progress=False)
 
 
 def test_the_distillation_expectile_is_the_lower_expectile_of_an_ambiguous_target():
