@@ -206,6 +206,9 @@ def test_hf_tokens_and_pooled(built, tmp_path):
     (["--pooling", "attention"], "pooling='attention' is not one of ['mean', 'modality', 'tokens']"),
     (["--task", "nowhere"], "unknown task 'nowhere'"),
     (["--transitions", "0"], "transitions=0 is outside"),
+    (["--colors", "red", "blue", "green"], "only Stack Blocks tasks have block colours, not 'safe_grab'"),
+    (["--task", "stack_blocks_3", "--colors", "red", "blue"], "stack_blocks_3 has 3 blocks"),
+    (["--task", "stack_blocks_3", "--colors", "red", "blue", "mauve"], "unknown colour(s) ['mauve']; accepted colours: ["),
 ])
 def test_cli_one_line_errors(tmp_path, capsys, option, message):
     assert main(["latents", "--out", str(tmp_path / "x"), *option]) == 2
@@ -227,3 +230,25 @@ def test_cli_builds_and_resumes(built, tmp_path, capsys):
     assert npy_files(out)[f"{shard_name(0)}/obs.npy"] == npy_files(whole)[f"{shard_name(0)}/obs.npy"]
     assert main(args) == 0
     assert "(1 kept from before)" in capsys.readouterr().out
+
+
+def test_a_build_of_other_colours_shows_and_names_them_and_keeps_the_slot_codes():
+    """``colors`` changes the looks and the text of every scene, not the task: the env the build
+    renders has the given colours in its model and its constraint text, the slot codes (the GT
+    observation's layout, so the GT teacher) are the task's, and the identity records them."""
+    from mjx_hj.envs import make
+    from mjx_hj.envs.objects import COLORS
+
+    config = LatentBuildConfig(**{**SMALL, "task": "stack_blocks_3", "colors": ["orange", "cyan", "green"]})
+    env, task = config.make_env(), make("stack_blocks_3")
+    code = np.array([0.0, 1.0, 0.0])  # slot 1
+    assert env.constraint_text(code) == "grasp the cyan cube"
+    assert task.constraint_text(code) == "grasp the blue cube"
+    def drawn(model, colour):
+        return bool(np.isclose(model.geom_rgba, COLORS[colour], atol=1e-6).all(axis=1).any())
+
+    assert drawn(env.mj_model, "cyan") and not drawn(env.mj_model, "blue")
+    assert drawn(task.mj_model, "blue") and not drawn(task.mj_model, "cyan")
+    assert (env.observation_size, env.constraint_size) == (task.observation_size, task.constraint_size)
+    assert config.identity()["colors"] == ["orange", "cyan", "green"]
+    assert LatentBuildConfig(**SMALL).identity()["colors"] == []  # the task's own (older builds: the same)

@@ -46,6 +46,10 @@ def register(commands: Any, bench: Any) -> None:
                    help="a VL filter (mjx-hj train --obs vl) of this task and encoder whose recoveries, on the "
                         "latents of each step's views, replace the shipped GT filter's: a round of fresh data "
                         "collected with the current VL filter (train on both with --latents DIR DIR)")
+    p.add_argument("--colors", nargs="+", default=list(defaults.colors), metavar="COLOUR",
+                   help="Stack Blocks: the blocks' colours, slot by slot, for every scene of this build "
+                        "(default: the task's own); builds of other colours, trained on together, vary what "
+                        "a colour word names")
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--workers", type=int, default=None, help="render worker processes (default: one per core; 0: in this process)")
     p.add_argument("--quiet", action="store_true", help="only the summary line")
@@ -68,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         shard_size=args.shard_size, num_envs=args.num_envs, steps=args.steps, image_size=args.size,
         multisamples=args.multisamples, encode_batch=args.encode_batch, recovery=args.recovery,
         exploration_noise=args.exploration_noise, exploration_noise_spread=args.exploration_noise_spread,
-        behaviour_filter=args.behaviour_filter, nominal=args.nominal, seed=args.seed)
+        behaviour_filter=args.behaviour_filter, nominal=args.nominal, colors=tuple(args.colors), seed=args.seed)
     if args.workers is not None and args.workers < 0:
         raise ValueError(f"--workers={args.workers} must be >= 0 (0 renders in this process)")
 

@@ -34,7 +34,7 @@ PANDA_JOINT_SPEED = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
 # Fields of a build's config that do not change any shard's content (resume may change them).
 _NOT_IDENTITY = ("transitions",)
 # Config fields added since v1 builds began, with the value older builds were made with.
-_ADDED_FIELDS = {"behaviour_filter": "", "exploration_noise_spread": 0.0, "nominal": "task"}
+_ADDED_FIELDS = {"behaviour_filter": "", "exploration_noise_spread": 0.0, "nominal": "task", "colors": []}
 # Per-row arrays of a shard besides the latents and next_index, stored as float16.
 _ROW_ARRAYS = ("obs", "action", "a_nom", "h", "next_h", "done", "truncated", "flags")
 NO_CONSTRAINT_TEXT = "none"  # a code naming no target (possible mid-episode on Stack Blocks)
@@ -85,6 +85,11 @@ class LatentBuildConfig:
     # the latents of each step's views, replace the shipped GT filter in the mixture: a round of
     # fresh data collected with the current VL filter. "" : the ``recovery`` rule.
     behaviour_filter: str = ""
+    # Stack Blocks: the blocks' colours of every scene of this build, slot by slot (the env's
+    # ``colors``; the slot codes, h and the GT teacher are unchanged, the views and the text
+    # are not): several builds of other colours teach a critic to read a colour word rather
+    # than three fixed pairs (the OOD suites' yellow and purple held out). () : the task's own.
+    colors: tuple[str, ...] = ()
     image_size: int = 224
     multisamples: int = dataclasses.field(default_factory=_view_multisamples)  # views' default (off)
     encode_batch: int = 256  # rows per encoder call: fixed, so latents never depend on workers
@@ -107,6 +112,22 @@ class LatentBuildConfig:
         if not isinstance(self.behaviour_filter, (str, os.PathLike)):
             raise ValueError(f"behaviour_filter={self.behaviour_filter!r}: give a VL filter directory or ''")
         object.__setattr__(self, "behaviour_filter", os.fspath(self.behaviour_filter))
+        object.__setattr__(self, "colors", tuple(self.colors))
+        if self.colors:
+            from mjx_hj.envs import default_config
+
+            own = getattr(default_config(self.task), "colors", None)
+            if own is None:
+                raise ValueError(f"colors={list(self.colors)}: only Stack Blocks tasks have block colours, "
+                                 f"not {self.task!r}")
+            if len(self.colors) != len(own):
+                raise ValueError(f"colors={list(self.colors)}: {self.task} has {len(own)} blocks "
+                                 f"(its own colours {list(own)}); give one colour per block")
+            from mjx_hj.envs.objects import COLORS
+
+            unknown = [c for c in self.colors if c not in COLORS]
+            if unknown:
+                raise ValueError(f"colors: unknown colour(s) {unknown}; accepted colours: {sorted(COLORS)}")
         if self.behaviour_filter and self.recovery != "shipped":
             raise ValueError(f"behaviour_filter={self.behaviour_filter!r} with recovery={self.recovery!r}: "
                              "the behaviour filter gives the recoveries; leave recovery at 'shipped'")
@@ -139,8 +160,16 @@ class LatentBuildConfig:
         return -(-self.transitions // self.shard_size)
 
     def identity(self) -> dict[str, Any]:
-        """The fields that fix the shards' content (all but ``transitions``)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in _NOT_IDENTITY}
+        """The fields that fix the shards' content (all but ``transitions``; tuples as the JSON
+        lists a stored identity holds)."""
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items() if k not in _NOT_IDENTITY}
+
+    def make_env(self) -> Any:
+        """The task's env with this build's looks (``colors``)."""
+        from mjx_hj import envs as registry
+
+        return registry.make(self.task, **({"colors": self.colors} if self.colors else {}))
 
 
 # ---- pieces ------------------------------------------------------------------------------------
@@ -384,7 +413,7 @@ def behaviour_for(env: Any, config: LatentBuildConfig) -> Behaviour:
         filter_key = (os.path.abspath(config.behaviour_filter), read_spec(config.behaviour_filter).params_sha256)
     key = (config.task, config.num_envs, config.steps, config.behaviour_nominal,
            config.behaviour_actor, config.exploration_noise, config.exploration_noise_spread, config.recovery,
-           config.nominal, filter_key)
+           config.nominal, config.colors, filter_key)
     if key not in _BEHAVIOURS:
         if len(_BEHAVIOURS) >= _MAX_BEHAVIOURS:
             _BEHAVIOURS.pop(next(iter(_BEHAVIOURS)))
@@ -587,14 +616,13 @@ def build_latents(
     info)`` is called with ``"start"`` (startup and compile seconds), ``"chunk"`` (rows
     encoded so far in a shard) and ``"shard"`` (its :class:`ShardReport`).
     """
-    from mjx_hj import envs as registry
     from mjx_hj.envs import render
     from mjx_hj.envs.views import ViewPool
     from mjx_hj.vl.observe import VLObserver
 
     start = time.perf_counter()
     out = Path(out_dir)
-    env = behaviour_env(registry.make(config.task), config.nominal)
+    env = behaviour_env(config.make_env(), config.nominal)
     if env.mj_model is None:
         raise ValueError(f"task {config.task!r} has no MuJoCo model to render; latent datasets need a Panda task")
     encoder = encoder_for_env(config.encoder, env)
