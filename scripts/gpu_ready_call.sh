@@ -28,6 +28,13 @@
 #          filters come back and the CPU evaluates the rest and the probes. Not yet run; next:
 #          `distill safe_grab 0.2,0.5` (GPU-scale Safe Grab distillation; at CPU scale tau 0.2
 #          did not lower CR);
+#   colours: Stack Blocks-3's distilled VL pipeline (modality pooling) on 65,536 latents of the
+#          task's colours and 32,768 of each of two other palettes (orange/cyan/green,
+#          white/pink/blue; `mjx-hj latents --colors`, session 27), then the main evaluation and
+#          color_only while the call lasts (the CPU evaluates the rest and the other suites). At
+#          CPU scale (session 27, RESULTS.md "Colour-varied latents") half the rows in other
+#          colours raised OC on the three suites from 0.04-0.12 to 0.14-0.18 and cost 0.14 of OC
+#          in distribution. Not yet run;
 #   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
@@ -44,7 +51,7 @@
 #          solver iterations instead of 10 (does it follow the sequential work?);
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | bench [256|512] | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | colours | bench [256|512] | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -69,6 +76,11 @@ distill)
   EXPECTILES=$3 POOLING=modality TRAIN_EXTRA="--distill-from checkpoints/$task/general" LATENTS_EXTRA="--exploration-noise-spread 1" \
     DEADLINE_S=540 timeout 560 bash scripts/gpu_vl_pipeline.sh "$task" 100000 20 "/tmp/vl_$task"
   tar czf "$OUT/distill_$task.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp "vl_$task" ;;
+colours)
+  PALETTES="orange,cyan,green white,pink,blue" PALETTE_TRANSITIONS=32768 POOLING=modality \
+    TRAIN_EXTRA="--distill-from checkpoints/stack_blocks_3/general" LATENTS_EXTRA="--exploration-noise-spread 1" \
+    timeout 560 bash scripts/gpu_vl_pipeline.sh stack_blocks_3 65536 20 /tmp/vl_stack_blocks_3 color_only
+  tar czf "$OUT/colours_stack_blocks_3.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp vl_stack_blocks_3 ;;
 bench)
   export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
@@ -123,6 +135,6 @@ dataset_physics)
         --num-envs $lanes --cameras ) > "$OUT/physics_$lanes.log" 2>&1
     grep -v "^dataset build \[" "$OUT/physics_$lanes.log"; grep "^dataset build \[" "$OUT/physics_$lanes.log" | tail -2
   done ;;
-*) echo "unknown mode $mode: expected sweep, vl, distill, bench, bench_sweep, dataset, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
+*) echo "unknown mode $mode: expected sweep, vl, distill, colours, bench, bench_sweep, dataset, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
 esac
 ls -la "$OUT"

@@ -6,6 +6,9 @@
 #     [REACH=N] bash scripts/gpu_vl_pipeline.sh TASK TRANSITIONS EPOCHS OUTDIR [SUITE]
 # REACH=N (avoid tasks) adds N latent transitions whose nominal is the probe's reach at an object
 # drawn per episode (`mjx-hj latents --nominal reach`, seed 1), trained on with the main set.
+# PALETTES="orange,cyan,green white,pink,blue" (Stack Blocks) adds, per palette, PALETTE_TRANSITIONS
+# (default 32768) latent transitions of scenes whose blocks have those colours (`mjx-hj latents
+# --colors`, seeds 2, 3, ...), trained on with the main set (docs/VL_TRAINING.md "Other colours").
 # EXPECTILES=0.5,0.2,... (with TRAIN_EXTRA="--distill-from ..."): one distilled filter per
 # expectile (`--distill-expectile`) on the same latents, in OUTDIR/train_tau<T>, then each one's
 # main evaluation in turn, in the order given, while the call's time lasts: one starts only if
@@ -26,6 +29,13 @@ if [ -n "${REACH:-}" ]; then
     --out "/tmp/lat_${task}_reach" 2>&1 | tail -2 | tee "$out/latents_reach.log"
   sets="$sets /tmp/lat_${task}_reach"
 fi
+seed=2
+for palette in ${PALETTES:-}; do
+  mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "${PALETTE_TRANSITIONS:-32768}" \
+    --num-envs 512 --steps 64 --shard-size 32768 --size 64 --workers 16 --colors ${palette//,/ } --seed $seed \
+    ${LATENTS_EXTRA:-} --out "/tmp/lat_${task}_$seed" 2>&1 | tail -2 | tee "$out/latents_$seed.log"
+  sets="$sets /tmp/lat_${task}_$seed"; seed=$((seed + 1))
+done
 t1=$(date +%s)
 # train_vl NAME [OPTION ...]: the VL filter of this recipe into $out/NAME, its log's tail in $out/NAME.log
 train_vl() {
