@@ -12,7 +12,8 @@ import pytest
 
 from mjx_hj import safety_filter as safety
 from mjx_hj.envs import make
-from mjx_hj.eval.rollout import FilteredPolicy, evaluate, rollout, scene_keys
+from mjx_hj.eval import protocols
+from mjx_hj.eval.rollout import FilteredPolicy, evaluate, scene_keys
 from mjx_hj.train import sweep
 from mjx_hj.trained import FilterSpec, TrainedFilter, init_params
 
@@ -44,11 +45,14 @@ def safe_grab():
 @pytest.mark.slow  # two MJX compiles of Safe Grab: about 2-4 min on a busy 2-core CPU
 def test_safe_grab_sweep_member_never_drives_the_gripper(safe_grab):
     env, trained = safe_grab
-    columns = sweep.evaluate_variant(env, trained, seed=7, episodes=SCENES)  # the sweep's own evaluation
+    # The sweep's own evaluation (evaluate_variant: the deployed filter under the main protocol,
+    # its columns), kept with its states so that one rollout compile serves both halves.
+    evaluation = protocols.evaluate_protocol(env, sweep.deployed_filter(trained), scenes=SCENES, seed=7,
+                                             keep_states=True)
+    columns = sweep.evaluation_columns(evaluation, "filtered")
     assert columns["intervention_rate"] == 1.0  # the filter acted at every step...
-    policy = FilteredPolicy(env, sweep.deployed_filter(trained))  # ... with the policy evaluate_variant runs
+    policy, traj = evaluation.policy, evaluation.result.trajectory  # ... with the policy it ran
     keys = scene_keys(7, SCENES)
-    traj = rollout(env, policy, keys, steps=STEPS, keep_states=True)
     first = jax.vmap(env.reset)(keys)
     before = jax.tree_util.tree_map(lambda s0, s: jnp.concatenate([s0[:, None], s[:, :-1]], axis=1), first, traj.states)
 
