@@ -12,7 +12,6 @@ import pytest
 
 from mjx_hj import safety_filter as safety
 from mjx_hj.envs import make
-from mjx_hj.eval import protocols
 from mjx_hj.eval.rollout import FilteredPolicy, evaluate, scene_keys
 from mjx_hj.train import sweep
 from mjx_hj.trained import FilterSpec, TrainedFilter, init_params
@@ -45,10 +44,9 @@ def safe_grab():
 @pytest.mark.slow  # two MJX compiles of Safe Grab: about 2-4 min on a busy 2-core CPU
 def test_safe_grab_sweep_member_never_drives_the_gripper(safe_grab):
     env, trained = safe_grab
-    # The sweep's own evaluation (evaluate_variant: the deployed filter under the main protocol,
-    # its columns), kept with its states so that one rollout compile serves both halves.
-    evaluation = protocols.evaluate_protocol(env, sweep.deployed_filter(trained), scenes=SCENES, seed=7,
-                                             keep_states=True)
+    # The sweep's own evaluation (evaluate_variant's), kept with its states so that one rollout
+    # compile serves both halves.
+    evaluation = sweep.variant_evaluation(env, trained, seed=7, episodes=SCENES, keep_states=True)
     columns = sweep.evaluation_columns(evaluation, "filtered")
     assert columns["intervention_rate"] == 1.0  # the filter acted at every step...
     policy, traj = evaluation.policy, evaluation.result.trajectory  # ... with the policy it ran

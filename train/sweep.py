@@ -83,12 +83,19 @@ def deployed_filter(trained: TrainedFilter, selection: str = "direct") -> Safety
     return safety.from_trained(trained, protocols.filter_config(trained.spec.task, selection))
 
 
+def variant_evaluation(env: Env, trained: TrainedFilter, *, seed: int, episodes: int,
+                       selection: str = "direct", keep_states: bool = False) -> protocols.ProtocolResult:
+    """One member's deployed filter under the main protocol on the fixed scenes
+    ``scene_keys(seed, episodes)`` of :mod:`mjx_hj.eval` (``keep_states``: with its states)."""
+    return protocols.evaluate_protocol(env, deployed_filter(trained, selection), scenes=episodes, seed=seed,
+                                       keep_states=keep_states)
+
+
 def evaluate_variant(env: Env, trained: TrainedFilter, *, seed: int, episodes: int,
                      selection: str = "direct") -> dict[str, Any]:
-    """One member's deployed filter on the fixed scenes ``scene_keys(seed, episodes)`` of
-    :mod:`mjx_hj.eval`: its failure rate, task score (SR) and intervention rate (IR)."""
-    evaluation = protocols.evaluate_protocol(env, deployed_filter(trained, selection), scenes=episodes, seed=seed)
-    return evaluation_columns(evaluation, "filtered")
+    """:func:`variant_evaluation`'s columns: failure rate, task score (SR) and intervention rate (IR)."""
+    return evaluation_columns(variant_evaluation(env, trained, seed=seed, episodes=episodes, selection=selection),
+                              "filtered")
 
 
 def evaluation_columns(evaluation: protocols.ProtocolResult, prefix: str) -> dict[str, Any]:
