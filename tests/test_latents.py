@@ -206,9 +206,9 @@ def test_hf_tokens_and_pooled(built, tmp_path):
     (["--pooling", "attention"], "pooling='attention' is not one of ['mean', 'modality', 'tokens']"),
     (["--task", "nowhere"], "unknown task 'nowhere'"),
     (["--transitions", "0"], "transitions=0 is outside"),
-    (["--colors", "red", "blue", "green"], "only Stack Blocks tasks have block colours, not 'safe_grab'"),
+    (["--colors", "red", "blue", "green"], "unknown config field(s) ['colors'] for 'safe_grab'; accepted: ["),
     (["--task", "stack_blocks_3", "--colors", "red", "blue"], "stack_blocks_3 has 3 blocks"),
-    (["--task", "stack_blocks_3", "--colors", "red", "blue", "mauve"], "unknown colour(s) ['mauve']; accepted colours: ["),
+    (["--task", "stack_blocks_3", "--colors", "red", "blue", "mauve"], "unknown colour 'mauve'; accepted colours: ["),
 ])
 def test_cli_one_line_errors(tmp_path, capsys, option, message):
     assert main(["latents", "--out", str(tmp_path / "x"), *option]) == 2
@@ -244,6 +244,7 @@ def test_a_build_of_other_colours_shows_and_names_them_and_keeps_the_slot_codes(
     code = np.array([0.0, 1.0, 0.0])  # slot 1
     assert env.constraint_text(code) == "grasp the cyan cube"
     assert task.constraint_text(code) == "grasp the blue cube"
+
     def drawn(model, colour):
         return bool(np.isclose(model.geom_rgba, COLORS[colour], atol=1e-6).all(axis=1).any())
 

@@ -114,20 +114,14 @@ class LatentBuildConfig:
         object.__setattr__(self, "behaviour_filter", os.fspath(self.behaviour_filter))
         object.__setattr__(self, "colors", tuple(self.colors))
         if self.colors:
+            # The env checks the colours themselves and which tasks have any (make_env); a build
+            # must keep the task's block count, or its rows would not be the task's (nor its teacher's).
             from mjx_hj.envs import default_config
 
             own = getattr(default_config(self.task), "colors", None)
-            if own is None:
-                raise ValueError(f"colors={list(self.colors)}: only Stack Blocks tasks have block colours, "
-                                 f"not {self.task!r}")
-            if len(self.colors) != len(own):
+            if own is not None and len(self.colors) != len(own):
                 raise ValueError(f"colors={list(self.colors)}: {self.task} has {len(own)} blocks "
                                  f"(its own colours {list(own)}); give one colour per block")
-            from mjx_hj.envs.objects import COLORS
-
-            unknown = [c for c in self.colors if c not in COLORS]
-            if unknown:
-                raise ValueError(f"colors: unknown colour(s) {unknown}; accepted colours: {sorted(COLORS)}")
         if self.behaviour_filter and self.recovery != "shipped":
             raise ValueError(f"behaviour_filter={self.behaviour_filter!r} with recovery={self.recovery!r}: "
                              "the behaviour filter gives the recoveries; leave recovery at 'shipped'")
@@ -413,7 +407,7 @@ def behaviour_for(env: Any, config: LatentBuildConfig) -> Behaviour:
         filter_key = (os.path.abspath(config.behaviour_filter), read_spec(config.behaviour_filter).params_sha256)
     key = (config.task, config.num_envs, config.steps, config.behaviour_nominal,
            config.behaviour_actor, config.exploration_noise, config.exploration_noise_spread, config.recovery,
-           config.nominal, config.colors, filter_key)
+           config.nominal, filter_key)  # not config.colors: looks do not change the physics
     if key not in _BEHAVIOURS:
         if len(_BEHAVIOURS) >= _MAX_BEHAVIOURS:
             _BEHAVIOURS.pop(next(iter(_BEHAVIOURS)))
