@@ -20,21 +20,22 @@ MJXHJ=(python3 -P -c "import sys; from mjx_hj.cli import main; sys.exit(main(sys
 mjxhj() { "${MJXHJ[@]}" "$@"; }  # (timeout takes the array: it cannot run a shell function)
 mkdir -p "$out"
 t0=$(date +%s)
-mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "$transitions" --num-envs 512 \
-  --steps 64 --shard-size 32768 --size 64 --workers 16 ${LATENTS_EXTRA:-} --out "/tmp/lat_$task" 2>&1 | tail -4 | tee "$out/latents.log"
-sets="/tmp/lat_$task"
-if [ -n "${REACH:-}" ]; then
-  mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "$REACH" --num-envs 512 \
-    --steps 64 --shard-size 32768 --size 64 --workers 16 --nominal reach --seed 1 ${LATENTS_EXTRA:-} \
-    --out "/tmp/lat_${task}_reach" 2>&1 | tail -2 | tee "$out/latents_reach.log"
-  sets="$sets /tmp/lat_${task}_reach"
-fi
+# latent_set SUFFIX TRANSITIONS LOG_LINES [OPTION ...]: build /tmp/lat_<task>SUFFIX with this recipe,
+# its log's tail in $out/latents<SUFFIX>.log, and add it to the training sets
+sets=""
+latent_set() {
+  local suffix=$1 count=$2 lines=$3; shift 3
+  mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "$count" --num-envs 512 \
+    --steps 64 --shard-size 32768 --size 64 --workers 16 "$@" ${LATENTS_EXTRA:-} --out "/tmp/lat_$task$suffix" \
+    2>&1 | tail -"$lines" | tee "$out/latents$suffix.log"
+  sets="$sets /tmp/lat_$task$suffix"
+}
+latent_set "" "$transitions" 4
+[ -z "${REACH:-}" ] || latent_set _reach "$REACH" 2 --nominal reach --seed 1
 seed=2
 for palette in ${PALETTES:-}; do
-  mjxhj latents --task "$task" --encoder default --pooling "$pooling" --transitions "${PALETTE_TRANSITIONS:-32768}" \
-    --num-envs 512 --steps 64 --shard-size 32768 --size 64 --workers 16 --colors ${palette//,/ } --seed $seed \
-    ${LATENTS_EXTRA:-} --out "/tmp/lat_${task}_$seed" 2>&1 | tail -2 | tee "$out/latents_$seed.log"
-  sets="$sets /tmp/lat_${task}_$seed"; seed=$((seed + 1))
+  latent_set "_$seed" "${PALETTE_TRANSITIONS:-32768}" 2 --colors ${palette//,/ } --seed $seed
+  seed=$((seed + 1))
 done
 t1=$(date +%s)
 # train_vl NAME [OPTION ...]: the VL filter of this recipe into $out/NAME, its log's tail in $out/NAME.log
