@@ -25,33 +25,44 @@
 #          once per critic expectile in TAUS (comma-separated, e.g. 0.2,0.5: `--distill-expectile`,
 #          session 26) on one latent build (each training ~45 s), then the main evaluations in
 #          TAUS's order while the call lasts (likely one; see EVAL_S in gpu_vl_pipeline.sh); the
-#          filters come back and the CPU evaluates the rest and the probes. Not yet run; next:
-#          `distill safe_grab 0.2,0.5` (GPU-scale Safe Grab distillation; at CPU scale tau 0.2
-#          did not lower CR);
+#          filters come back and the CPU evaluates the rest and the probes. Session 28 (H100):
+#          `distill safe_grab 0.2,0.5` in 353 s (latents 183 s, both trainings 67 s, tau 0.2's
+#          evaluation 103 s): tau 0.2 SR 0.00 / CR 0.28, tau 0.5 0.02 / 0.46 (RESULTS.md);
 #   colours: Stack Blocks-3's distilled VL pipeline (modality pooling) on 65,536 latents of the
 #          task's colours and 32,768 of each of two other palettes (orange/cyan/green,
 #          white/pink/blue; `mjx-hj latents --colors`, session 27), then the main evaluation and
 #          color_only while the call lasts (the CPU evaluates the rest and the other suites). At
 #          CPU scale (session 27, RESULTS.md "Colour-varied latents") half the rows in other
 #          colours raised OC on the three suites from 0.04-0.12 to 0.14-0.18 and cost 0.14 of OC
-#          in distribution. Not yet run;
+#          in distribution. Session 28 (H100): the call ran out in the main evaluation (the
+#          latents' three process start-ups, ~70 s each); on the CPU: OOD OC 0.10-0.22 against
+#          the shipped filter's 0.04-0.08, in distribution SR 0.34 / OC 0.86 (shipped 0.48 / 0.84);
 #   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
 #          session 18's runs of 170 / 90 / 120 s on an H200 all ran out before printing, so
 #          each now has 260 s and the K = 8 sweep ratio has a call of its own (`bench_sweep`).
-#   dataset [N]: issue 14's GPU rate, N (default 500) trajectories with all six cameras at 256 x 256,
-#          raw and diagnostic videos, 15 niced view processes rendering and encoding while the
-#          physics steps on 512 lanes. Session 19 (H100, 64 lanes): 0.67 trajectories/s;
-#          session 20 (H100, 256 lanes): 0.50; session 24 (H200, 512 lanes, workers not yet
-#          niced, cut at 555 s): 1.06 after the compile, a 16-core host at load 17; session 25
-#          (niced, cut at 420 s): 1.12, load 10, the workers still the limit (BENCHMARKS.md).
+#   dataset [N] [LANES]: issue 14's GPU rate, a build of N (default 5000) trajectories with all six
+#          cameras at 256 x 256, raw and diagnostic videos, 15 niced view processes rendering and
+#          encoding while the physics steps on LANES (default 256) lanes, cut at 555 s: with N well
+#          above LANES every lane refills, so the rate after the first wave is the steady one a full
+#          build runs at. Sessions 24, 25 and 28 asked 500 on 512 lanes: every trajectory started at
+#          once and finished in one wave (short ones first), so their 1.01-1.12 trajectories/s after
+#          the compile (peak 1.20-1.21) are the wave's, and the workers were busy only ~40% of the
+#          time (session 28, H100: 2,770 worker-seconds over 15 workers x 474 s). Session 28's
+#          refill try got a fresh machine with 215 s left: its 124 s compile left no trajectory.
+#   dataset_card: issue 14's full-build card: the default build of 5,000 trajectories (seed 0) with
+#          no cameras (physics, labels and CSVs: the same trajectories a six-camera build of the
+#          seed has; the card's statistics do not depend on the views) on 1024 lanes (session 24:
+#          0.25 s a step there, ~24 trajectories/s of physics at a mean 172 frames), into
+#          runs/ds_full (kept between calls on a warm machine: a cut build resumes in the next call),
+#          then `dataset check` and `dataset card` of what is complete;
 #   dataset_split: the build's physics on the GPU (`mjx-hj bench dataset`): env.step alone at
 #          1024 and 4096 lanes (is the step's time flat in the width?), and at 1024 with 4
 #          solver iterations instead of 10 (does it follow the sequential work?);
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | colours | bench [256|512] | bench_sweep | dataset [N] | dataset_split | dataset_turns | dataset_physics
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | colours | bench [256|512] | bench_sweep | dataset [N] [LANES] | dataset_card | dataset_split | dataset_turns | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -91,18 +102,28 @@ bench_sweep)
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
   ( time timeout 540 python3 -P -m mjx_hj.cli $b --hidden-size 256 --depth 3 --sweep 8 ) 2>&1 | tee "$OUT/sg_256_sweep8.txt" ;;
 dataset)
-  # Session 24 (H200): 512 lanes (the step costs about the same at 256-1024: dataset_split),
-  # 15 view workers niced below the physics driver (build.VIEW_WORKER_NICENESS), cut at 555 s.
-  n=${2:-500}
+  # 15 view workers niced below the physics driver (build.VIEW_WORKER_NICENESS), cut at 555 s;
+  # the step costs about the same at 256-1024 lanes (dataset_split), and 256 lanes refill a
+  # trajectory every ~0.7 s at a mean 172 frames and ~0.4 s a step: ahead of 15 workers.
+  n=${2:-5000}; lanes=${3:-256}
   nproc; python3 -c "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"
   ( sleep 300; uptime; nvidia-smi --query-gpu=utilization.gpu --format=csv,noheader ) & monitor=$!
-  ( time timeout 555 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs 512 \
+  ( time timeout 555 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs "$lanes" \
       --cameras ${six//,/ } --size 256 --workers 15 ) > "$OUT/build.log" 2>&1
   kill $monitor 2>/dev/null  # a build shorter than 300 s: no load line after the call's end
-  grep -v "^dataset build \[" "$OUT/build.log"; grep "^dataset build \[" "$OUT/build.log" | awk 'NR % 20 == 0'
+  # (rawvideo lines: ffmpeg of the videos in flight when the cut stopped their workers; their
+  # trajectories stay unfinished, and a resumed build redoes them)
+  grep -v -e "^dataset build \[" -e rawvideo "$OUT/build.log"; grep "^dataset build \[" "$OUT/build.log" | awk 'NR % 20 == 0'
   uptime
   python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -30 "$OUT/card.md"
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null ;;
+dataset_card)
+  ( time timeout 480 python3 -P -m mjx_hj.cli dataset build --trajectories 5000 --out runs/ds_full --num-envs 1024 ) \
+    > "$OUT/build_full.log" 2>&1
+  grep -v "^dataset build \[" "$OUT/build_full.log"; grep "^dataset build \[" "$OUT/build_full.log" | awk 'NR % 20 == 0'
+  timeout 60 python3 -P -m mjx_hj.cli dataset check runs/ds_full 2>&1 | tail -3
+  python3 -P -m mjx_hj.cli dataset card runs/ds_full > "$OUT/card_full.md" 2>&1; cat "$OUT/card_full.md"
+  cp runs/ds_full/index.csv runs/ds_full/dataset.json "$OUT"/ 2>/dev/null ;;
 dataset_split)
   # Session 22 (H200): the physics alone is 0.33-0.44 s an iteration at 256 lanes, with or
   # without 14 view processes rendering beside it (so no GL contention), and session 19's
@@ -135,6 +156,6 @@ dataset_physics)
         --num-envs $lanes --cameras ) > "$OUT/physics_$lanes.log" 2>&1
     grep -v "^dataset build \[" "$OUT/physics_$lanes.log"; grep "^dataset build \[" "$OUT/physics_$lanes.log" | tail -2
   done ;;
-*) echo "unknown mode $mode: expected sweep, vl, distill, colours, bench, bench_sweep, dataset, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
+*) echo "unknown mode $mode: expected sweep, vl, distill, colours, bench, bench_sweep, dataset, dataset_card, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
 esac
 ls -la "$OUT"

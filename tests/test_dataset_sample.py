@@ -209,3 +209,16 @@ def test_a_build_cut_by_sigterm_reports_what_it_measured(tmp_path, monkeypatch, 
     assert "2.5 s physics" in out and "1.0 s waiting for view workers, 0.5 s writing" in out
     assert "render 3.0, captions 0.5, encode 1.0" in out
     assert signal.getsignal(signal.SIGTERM) == before  # the handler is the build's only
+
+
+def test_the_report_says_how_busy_the_view_workers_were(capsys):
+    """4.5 worker-seconds of video jobs over 2 workers and a 4 s build: busy 56% of the time;
+    the share is the workers' limit indicator, so it must not count the physics' time."""
+    from mjx_hj.dataset.cli import print_report
+
+    report = b.BuildReport(built=1, skipped=0, seconds=4.0, compile_s=2.0, physics_s=2.5,
+                           video_seconds={"render_s": 3.0, "draw_s": 0.5, "encode_s": 1.0, "wait_s": 1.0})
+    assert report.view_worker_busy(2) == pytest.approx(4.5 / 8.0)
+    assert report.view_worker_busy(0) == 0.0
+    print_report("ds", report, 2)
+    assert "(2 view workers, busy 56% of the build's time)" in capsys.readouterr().out

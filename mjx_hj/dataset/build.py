@@ -600,6 +600,12 @@ class BuildReport:
         """Share of the lanes' iterations that went into trajectories (1: no lane waited)."""
         return self.active_iterations / self.lane_iterations if self.lane_iterations else 0.0
 
+    def view_worker_busy(self, workers: int) -> float:
+        """Share of ``workers`` view workers' time over the build's wall time that went into
+        finished video jobs (near 1: the workers are the limit; jobs in flight are not counted)."""
+        work = sum(self.video_seconds.get(k, 0.0) for k in ("render_s", "draw_s", "encode_s"))
+        return work / (workers * self.seconds) if workers > 0 and self.seconds > 0 else 0.0
+
     @property
     def steady_rate(self) -> float:
         """Trajectories/s after the compile (0 when only one chunk was built)."""

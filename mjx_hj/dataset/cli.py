@@ -141,7 +141,8 @@ def print_report(out: Any, report: Any, workers: int) -> None:
               f"for view workers, {report.seconds - report.physics_s - wait:.1f} s writing", flush=True)
     if report.video_seconds.get("render_s"):
         v = report.video_seconds
-        print(f"  videos ({workers or 'no'} view workers), worker-seconds: render {v['render_s']:.1f}, "
+        busy = f", busy {report.view_worker_busy(workers):.0%} of the build's time" if workers else ""
+        print(f"  videos ({workers or 'no'} view workers{busy}), worker-seconds: render {v['render_s']:.1f}, "
               f"captions {v['draw_s']:.1f}, encode {v['encode_s']:.1f}", flush=True)
 
 
