@@ -392,6 +392,25 @@ def single_filter_observation(obs: jax.Array, k: int, constraint_size: int) -> j
     return jnp.concatenate([obs[..., :-constraint_size], code], axis=-1)
 
 
+def member_views(obs: jax.Array, constraint_size: int, member_input_size: int = 0) -> list[jax.Array]:
+    """What each Single filter ``k`` reads of one composed observation ``obs``.
+
+    GT (``member_input_size`` 0): ``obs`` ends with the episode's multi-hot and filter ``k``
+    reads it with ``one_hot(k)`` in its place. VL (``member_input_size`` D): ``obs`` is
+    ``[z_0, ..., z_{K-1}, code]``, each ``z_k`` the row's views and robot state encoded with
+    filter ``k``'s own constraint as the text (:meth:`mjx_hj.vl.observe.VLObserver.member_inputs`).
+    """
+    if not member_input_size:
+        return [single_filter_observation(obs, k, constraint_size) for k in range(constraint_size)]
+    expected = constraint_size * member_input_size + constraint_size
+    if obs.shape[-1] != expected:
+        raise ValueError(
+            f"a VL Single observation of {constraint_size} filters of input {member_input_size} has "
+            f"{expected} entries ([z_0 .. z_{constraint_size - 1}, code]), got {obs.shape[-1]}"
+        )
+    return [obs[..., k * member_input_size:(k + 1) * member_input_size] for k in range(constraint_size)]
+
+
 def compose_single_filters(
     critics: Sequence[SafetyCritic],
     obs: jax.Array,
@@ -400,12 +419,14 @@ def compose_single_filters(
     config: FilterConfig,
     constraint_size: int,
     may_act: jax.Array | float = 1.0,
+    member_input_size: int = 0,
 ) -> FilterOutput:
     """Composition of Single filters on one state (paper Section 4.2).
 
     Filter ``k`` is active when the episode's multi-hot ``obs[-constraint_size:]`` has a 1 at
     ``k``; it triggers when ``Q_k(z_k, a_nom) < epsilon``. If any triggers, the triggered
-    filter with the lowest ``Q_k(z_k, a_nom)`` executes its safe action.
+    filter with the lowest ``Q_k(z_k, a_nom)`` executes its safe action. ``z_k`` is
+    :func:`member_views`'s (GT, or VL with ``member_input_size``).
     """
     if len(critics) != constraint_size:
         raise ValueError(
@@ -413,7 +434,7 @@ def compose_single_filters(
             f"filters for constraint_size={constraint_size}"
         )
     code = obs[-constraint_size:]
-    views = [single_filter_observation(obs, k, constraint_size) for k in range(constraint_size)]
+    views = member_views(obs, constraint_size, member_input_size)
     q = jnp.stack([jnp.reshape(c.q(z, a_nom), ()) for c, z in zip(critics, views)])
     active = code > 0.5
     q_active = jnp.where(active, q, jnp.inf)
@@ -451,6 +472,8 @@ class SafetyFilter:
     config: FilterConfig = struct.field(pytree_node=False)
     composition: str = struct.field(pytree_node=False, default="general")
     constraint_size: int = struct.field(pytree_node=False, default=0)
+    # VL Single: each filter's input size D; obs is then [z_0 .. z_{K-1}, code] (member_views)
+    member_input_size: int = struct.field(pytree_node=False, default=0)
 
     def __post_init__(self) -> None:
         if self.composition not in FILTER_KINDS:
@@ -466,7 +489,8 @@ class SafetyFilter:
         if self.composition == "general":
             return filter_action(self.critics[0], obs, a_nom, key, self.config, may_act)
         return compose_single_filters(
-            self.critics, obs, a_nom, key, self.config, self.constraint_size, may_act
+            self.critics, obs, a_nom, key, self.config, self.constraint_size, may_act,
+            self.member_input_size,
         )
 
     def batch(
@@ -486,11 +510,16 @@ def general_filter(critic: SafetyCritic, config: FilterConfig) -> SafetyFilter:
 
 
 def single_filters(
-    critics: Sequence[SafetyCritic], config: FilterConfig, constraint_size: int | None = None
+    critics: Sequence[SafetyCritic],
+    config: FilterConfig,
+    constraint_size: int | None = None,
+    member_input_size: int = 0,
 ) -> SafetyFilter:
+    """Composed Single filters; ``member_input_size`` > 0 for VL ones (see :func:`member_views`)."""
     size = len(critics) if constraint_size is None else constraint_size
     return SafetyFilter(
-        critics=tuple(critics), config=config, composition="single", constraint_size=size
+        critics=tuple(critics), config=config, composition="single", constraint_size=size,
+        member_input_size=member_input_size,
     )
 
 
@@ -507,14 +536,18 @@ def from_trained(trained: Any, config: FilterConfig | None = None) -> SafetyFilt
     if spec.kind == "general":
         return general_filter(trained, config)
     if spec.kind == "single":
-        if spec.obs_mode == "vl":
-            raise ValueError(
-                "composing VL Single filters needs each filter's own constraint encoding; "
-                "from_trained composes GT (and toy) Single filters, whose observation ends with "
-                "the constraint multi-hot"
-            )
         n = int(spec.n_filters)
-        return single_filters([trained.single(k) for k in range(n)], config, n)
+        members = [trained.single(k) for k in range(n)]
+        if spec.obs_mode != "vl":
+            return single_filters(members, config, n)
+        if len(spec.input_shape) != 1:
+            raise ValueError(
+                f"composing VL Single filters takes pooled latents (mean or modality pooling), not "
+                f"{spec.vl.pooling if spec.vl is not None else '?'} pooling's tokens "
+                f"{tuple(spec.input_shape)}"
+            )
+        # Each filter reads the views encoded with its own constraint (VLObserver.member_inputs).
+        return single_filters(members, config, n, member_input_size=int(spec.input_shape[0]))
     raise ValueError(f"unknown filter kind {spec.kind!r}; accepted: {list(FILTER_KINDS)}")
 
 
@@ -547,6 +580,7 @@ __all__ = [
     "general_filter",
     "hold_action",
     "load",  # noqa: F822 (lazy re-export, see __getattr__)
+    "member_views",
     "min_deviation_action",
     "pass_through",
     "preset",

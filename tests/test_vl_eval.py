@@ -153,6 +153,74 @@ def test_observer_equals_the_latent_build_on_the_same_states(tmp_path):
     assert not np.allclose(z[0], z[-1])  # different states, different observations
 
 
+# ---- VL Single sets: each filter reads its own constraint -----------------------------------------
+
+SHIPPED_SINGLE = ROOT / "checkpoints" / "safe_grab" / "single"
+# one atomic and three compound constraints (milk box, wine bottle, black book)
+CODES = np.asarray([[0, 1, 0], [1, 1, 0], [0, 1, 1], [1, 0, 1]], np.float32)
+
+
+def test_vl_single_set_on_the_gt_encoder_acts_as_the_gt_single_set(env):
+    """On the gt encoder (one token: the GT observation) filter k's own input is the observation
+    with one_hot(k) as its constraint, which is what the GT composition feeds filter k; so the
+    shipped GT Single set relabelled as VL must act exactly as the GT set, on compound
+    constraints too. epsilon 1 makes every active filter trigger, so the lowest Q picks the
+    acting filter and its own view samples the safe action: a member fed another's view shows."""
+    import jax
+
+    single = load(SHIPPED_SINGLE, kind="single")
+    vl = as_vl(single)
+    keys = jax.random.split(jax.random.PRNGKey(3), len(CODES))
+    state = jax.jit(jax.vmap(env.reset_with_constraint))(keys, CODES)
+    with VLObserver.for_filter(env, vl) as observer:
+        assert observer.single_members == 3
+        inputs = observer(state)
+    obs = np.asarray(state.obs)
+    k_count, d = CODES.shape[1], obs.shape[1]
+    assert inputs.shape == (len(CODES), k_count * d + k_count)
+    for k in range(k_count):
+        np.testing.assert_array_equal(inputs[:, k * d:(k + 1) * d], safety.single_filter_observation(obs, k, k_count))
+    np.testing.assert_array_equal(inputs[:, -k_count:], CODES)
+    config = dataclasses.replace(protocols.filter_config("safe_grab", "sampling"), epsilon=1.0)
+    a_nom = np.tile(np.asarray([0.0, 0.0, -1.0, 0, 0, 0, 0], np.float32), (len(CODES), 1))
+    gt = safety.from_trained(single, config).batch(obs, a_nom, keys)
+    out = safety.from_trained(vl, config).batch(inputs, a_nom, keys)
+    assert np.asarray(gt.intervened).all()
+    for field in ("action", "q_nominal", "acting_filter", "intervened"):
+        np.testing.assert_array_equal(np.asarray(getattr(out, field)), np.asarray(getattr(gt, field)))
+    assert len(set(np.asarray(gt.acting_filter).tolist())) > 1  # more than one member acted
+    with pytest.raises(ValueError, match=r"has 174 entries \(\[z_0 .. z_2, code\]\), got 57"):
+        safety.from_trained(vl, config)(obs[0], a_nom[0], keys[0])
+    with pytest.raises(ValueError, match="takes pooled latents"):
+        safety.from_trained(as_vl(single, pooling="attention"), config)
+    with pytest.raises(ValueError, match="a VL Single set of 2 filters for safe_grab, whose constraints have 3 slots"):
+        VLObserver(env, "gt", single_members=2)
+
+
+@pytest.mark.slow
+def test_vl_single_inputs_change_only_the_text_for_the_default_encoder(env):
+    """Default encoder, modality pooling: filter k's input is the row's views and state with
+    filter k's constraint as the text, so the image and state segments are every filter's and the
+    row's own (General) ones, the text segment differs between filters, and the filter of the
+    row's own atomic constraint reads exactly what a General filter reads."""
+    import jax
+
+    codes = CODES[:1]  # the wine bottle alone
+    state = jax.jit(jax.vmap(env.reset_with_constraint))(jax.random.split(jax.random.PRNGKey(5), 1), codes)
+    with VLObserver(env, "default", "modality", image_size=64) as general, \
+            VLObserver(env, "default", "modality", image_size=64, single_members=3) as members:
+        z = general(state)
+        inputs = members(state)
+    d = z.shape[1]
+    images, text = slice(0, 128), slice(128, 256)  # the default encoder's modality segments (128 wide each)
+    np.testing.assert_array_equal(inputs[:, d:2 * d], z)  # filter 1 guards the wine bottle: the row's own
+    for k in (0, 2):
+        own = inputs[:, k * d:(k + 1) * d]
+        np.testing.assert_array_equal(own[:, images], z[:, images])
+        np.testing.assert_array_equal(own[:, 256:], z[:, 256:])  # the robot state's segment
+        assert not np.allclose(own[:, text], z[:, text])
+
+
 # ---- demo and bench ---------------------------------------------------------------------------
 
 def test_demo_obs_vl_without_a_vl_filter_says_how_to_make_one(tmp_path, capsys):

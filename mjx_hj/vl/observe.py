@@ -49,6 +49,8 @@ class VLObserver:
     spec of a given Encoder object (what :meth:`vl_spec` records). ``pooling``: one of
     :data:`mjx_hj.vl.pooling.POOLINGS`. ``workers``: the view pool's processes (0: render in
     this process; the pool starts on the first call and stays up until :meth:`close`).
+    ``single_members``: 0 for a General filter's input; K for a VL Single set of K filters,
+    whose input is :meth:`member_inputs` (each filter's own constraint as the text).
     """
 
     def __init__(
@@ -63,6 +65,7 @@ class VLObserver:
         *,
         task: str | None = None,
         spec: str | None = None,
+        single_members: int = 0,
     ):
         from mjx_hj.envs import render
         from mjx_hj.envs.views import DEFAULT_SIZE, MAX_IMAGE_SIZE
@@ -87,6 +90,10 @@ class VLObserver:
         self.workers = workers
         self.task = task_name(env) if task is None else task
         self._texts = latents.ConstraintTexts(self.task_env, self.task)
+        self.single_members = validation.integer("single_members", single_members, 0)
+        if self.single_members and self.single_members != self.task_env.constraint_size:
+            raise ValueError(f"a VL Single set of {self.single_members} filters for {self.task}, whose "
+                             f"constraints have {self.task_env.constraint_size} slots (one filter each)")
         self._pool = None
 
     # ---- the steps -------------------------------------------------------------------------
@@ -127,9 +134,27 @@ class VLObserver:
 
         return np.asarray(filter_input(latents.tokens, latents.mask, self.pooling, self.segments), np.float32)
 
+    def member_inputs(self, views: np.ndarray | None, obs: np.ndarray) -> np.ndarray:
+        """A VL Single set's input, float32 ``[B, K * D + K]``: ``z_k`` for every filter ``k``
+        (the rows' views and robot state, encoded with ``one_hot(k)``'s constraint as the text:
+        what filter ``k`` was trained on: ``mjx_hj.train.offline``'s member rows), then
+        the rows' own multi-hot, which says which filters are active
+        (:func:`mjx_hj.safety_filter.member_views` reads it back)."""
+        obs = np.asarray(obs, np.float32)
+        size = self.task_env.constraint_size
+        zs = []
+        for k in range(size):
+            own = obs.copy()
+            own[:, -size:] = np.eye(size, dtype=np.float32)[k]
+            zs.append(self.filter_input(self.encode(views, own)))
+        return np.concatenate(zs + [obs[:, -size:]], axis=1)
+
     def __call__(self, states: Any) -> np.ndarray:
         """float32 filter input for a batch of env States (leading batch axis)."""
-        return self.filter_input(self.encode(self.render(states), np.asarray(states.obs)))
+        views, obs = self.render(states), np.asarray(states.obs)
+        if self.single_members:
+            return self.member_inputs(views, obs)
+        return self.filter_input(self.encode(views, obs))
 
     # ---- records and checks ------------------------------------------------------------------
 
@@ -166,7 +191,8 @@ class VLObserver:
             raise ValueError(f"the VL filter's encoder {vl.encoder!r} ({vl.encoder_id}) is not available "
                              f"here: {err}") from err
         observer = cls(env, encoder, vl.pooling, vl.image_size, vl.multisamples, vl.views, workers,
-                       task=spec.task, spec=vl.encoder)
+                       task=spec.task, spec=vl.encoder,
+                       single_members=int(spec.n_filters) if spec.kind == "single" else 0)
         differ = vl.differences(observer.vl_spec())
         if differ:
             raise ValueError(f"the VL filter was trained on encoder {vl.encoder!r} (id {vl.encoder_id}, weights "
