@@ -21,6 +21,9 @@
 #          checkpoints/TASK/general" distils the GT teacher (session 25: Stack Blocks-3 SR 0.48 /
 #          OC 0.84 in 546 s, shipped; Safe Wipe wiped 0.38 at CR 0.24 and probe CR 0.84, not
 #          shipped; session 26: Stack Blocks-4 SR 0.06 / OC 0.70 in 517 s, shipped);
+#          TRAIN_EXTRA="--filter single" trains a VL Single set instead (its evaluation composes
+#          the filters, each on its own constraint's encoding: session 28), never run on a GPU:
+#          `TRAIN_EXTRA="--filter single" bash scripts/gpu_ready_call.sh vl stack_blocks_3 modality`;
 #   distill TASK TAUS: the VL pipeline of TASK (modality pooling) distilling checkpoints/TASK/general
 #          once per critic expectile in TAUS (comma-separated, e.g. 0.2,0.5: `--distill-expectile`,
 #          session 26) on one latent build (each training ~45 s), then the main evaluations in
