@@ -140,13 +140,12 @@ class VLObserver:
         what filter ``k`` was trained on: ``mjx_hj.train.offline``'s member rows), then
         the rows' own multi-hot, which says which filters are active
         (:func:`mjx_hj.safety_filter.member_views` reads it back)."""
+        from mjx_hj.safety_filter import single_filter_observation  # the GT sets' view of filter k
+
         obs = np.asarray(obs, np.float32)
         size = self.task_env.constraint_size
-        zs = []
-        for k in range(size):
-            own = obs.copy()
-            own[:, -size:] = np.eye(size, dtype=np.float32)[k]
-            zs.append(self.filter_input(self.encode(views, own)))
+        zs = [self.filter_input(self.encode(views, np.asarray(single_filter_observation(obs, k, size))))
+              for k in range(size)]
         return np.concatenate(zs + [obs[:, -size:]], axis=1)
 
     def __call__(self, states: Any) -> np.ndarray:
