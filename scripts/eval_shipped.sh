@@ -3,10 +3,10 @@
 # rows (Sampling and Actor) on the 50 fixed scenes, the VL General rows (Sampling and Actor, live
 # cameras), and for the avoid tasks the constraint-satisfaction probe (General: Sampling and
 # Actor; Single and VL General: Sampling).
-# Usage: [BATCH_SIZE=10] [PARALLEL=1] [KINDS="general single vl_general"] scripts/eval_shipped.sh CHECKPOINTS OUT [TASKS...]
+# Usage: [BATCH_SIZE=10] [PARALLEL=1] [KINDS="general single vl_general vl_single"] scripts/eval_shipped.sh CHECKPOINTS OUT [TASKS...]
 # Scenes run in jitted batches of BATCH_SIZE (10, as every table's run so far; any size runs since
 # the CPU stall's fix, BENCHMARKS.md). PARALLEL=1 runs the tasks side by side (a GPU); default one
-# after another. KINDS: which shipped kinds of each task (default all three).
+# after another. KINDS: which shipped kinds of each task (default all four; a task without one skips it).
 set -u
 ckpt=$1; out=$2; shift 2
 tasks=${*:-safe_grab safe_wipe stack_blocks_3 stack_blocks_4}
@@ -16,7 +16,7 @@ export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.2}
 evaluate() {
   local task=$1 log="$out/$1/eval_log.txt" start; start=$(date +%s); mkdir -p "$out/$task"
   $run eval --task $task --filter nominal $bs --videos 0 --out "$out/$task/nominal" >> "$log" 2>&1
-  for kind in ${KINDS:-general single vl_general}; do
+  for kind in ${KINDS:-general single vl_general vl_single}; do
     [ -e "$ckpt/$task/$kind/spec.json" ] || continue
     # The kind the checkpoint holds, and its observation mode (vl_<kind>: a VL filter on live views).
     case $kind in vl_*) how="--obs vl" ;; *) how="--filter $kind" ;; esac

@@ -47,25 +47,32 @@
 #          each now has 260 s and the K = 8 sweep ratio has a call of its own (`bench_sweep`).
 #   dataset [N] [LANES]: issue 14's GPU rate, a build of N (default 5000) trajectories with all six
 #          cameras at 256 x 256, raw and diagnostic videos, 15 niced view processes rendering and
-#          encoding while the physics steps on LANES (default 256) lanes, cut at 555 s: with N well
+#          encoding while the physics steps on LANES (default 1024) lanes, cut at 555 s: with N well
 #          above LANES every lane refills, so the rate after the first wave is the steady one a full
-#          build runs at. Sessions 24, 25 and 28 asked 500 on 512 lanes: every trajectory started at
-#          once and finished in one wave (short ones first), so their 1.01-1.12 trajectories/s after
-#          the compile (peak 1.20-1.21) are the wave's, and the workers were busy only ~40% of the
-#          time (session 28, H100: 2,770 worker-seconds over 15 workers x 474 s). Session 28's
-#          refill try got a fresh machine with 215 s left: its 124 s compile left no trajectory.
+#          build runs at. Sessions 24, 25 and 28 asked 500 on 512 lanes: one wave (1.01-1.12
+#          trajectories/s after the compile, workers busy ~40%). Session 29 (H200) asked 5,000 on
+#          256 lanes: 0.66 trajectories/s, the workers busy only 23% and the GPU at 99%: the physics
+#          limits at 256 lanes (its build iteration ~2.0 s against ~1.2 s at 1024 lanes without
+#          cameras, where the physics alone gave 4.81 trajectories/s), so the lanes are now 1024,
+#          where the physics outruns the 15 workers (~2.2 trajectories/s at 6.8 worker-seconds each).
 #   dataset_card: issue 14's full-build card: the default build of 5,000 trajectories (seed 0) with
 #          no cameras (physics, labels and CSVs: the same trajectories a six-camera build of the
-#          seed has; the card's statistics do not depend on the views) on 1024 lanes (session 24:
-#          0.25 s a step there, ~24 trajectories/s of physics at a mean 172 frames), into
-#          runs/ds_full (kept between calls on a warm machine: a cut build resumes in the next call),
-#          then `dataset check` and `dataset card` of what is complete;
+#          seed has; the card's statistics do not depend on the views) on LANES (default 1024)
+#          lanes into runs/ds_full (kept between calls on a warm machine: a cut build resumes in the
+#          next call, its compile from the persistent cache), then `dataset check` and `dataset card`
+#          of what is complete. Session 29 (H200, 1024 lanes): 1,553 in the call (4.81
+#          trajectories/s after a 130 s compile), so a full build takes two more warm calls;
+#   dataset_parts: where the build's iteration goes on the GPU at 1024 lanes (`mjx-hj bench dataset
+#          --parts labels iteration segment`): session 29's builds iterated in ~1.2 s (1024 lanes) and
+#          ~2.0 s (256) against env.step's 0.25 / 0.44 s alone (session 24), ~4.6x at both widths
+#          (the 2-core CPU: 1.7x), so the labels, the nominal or the segment's selects cost most
+#          of a GPU iteration;
 #   dataset_split: the build's physics on the GPU (`mjx-hj bench dataset`): env.step alone at
 #          1024 and 4096 lanes (is the step's time flat in the width?), and at 1024 with 4
 #          solver iterations instead of 10 (does it follow the sequential work?);
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | colours | bench [256|512] | bench_sweep | dataset [N] [LANES] | dataset_card | dataset_split | dataset_turns | dataset_physics
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | colours | bench [256|512] | bench_sweep | dataset [N] [LANES] | dataset_card [LANES] | dataset_parts | dataset_split | dataset_turns | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -106,9 +113,9 @@ bench_sweep)
   ( time timeout 540 python3 -P -m mjx_hj.cli $b --hidden-size 256 --depth 3 --sweep 8 ) 2>&1 | tee "$OUT/sg_256_sweep8.txt" ;;
 dataset)
   # 15 view workers niced below the physics driver (build.VIEW_WORKER_NICENESS), cut at 555 s;
-  # the step costs about the same at 256-1024 lanes (dataset_split), and 256 lanes refill a
-  # trajectory every ~0.7 s at a mean 172 frames and ~0.4 s a step: ahead of 15 workers.
-  n=${2:-5000}; lanes=${3:-256}
+  # the build's physics at 1024 lanes gives ~4.8 trajectories/s (session 29, no cameras), ahead of
+  # 15 workers' ~2.2; at 256 lanes it gave 1.1 at most and limited the build (session 29).
+  n=${2:-5000}; lanes=${3:-1024}
   nproc; python3 -c "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"
   ( sleep 300; uptime; nvidia-smi --query-gpu=utilization.gpu --format=csv,noheader ) & monitor=$!
   ( time timeout 555 python3 -P -m mjx_hj.cli dataset build --trajectories "$n" --out /tmp/ds --num-envs "$lanes" \
@@ -121,12 +128,19 @@ dataset)
   python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -30 "$OUT/card.md"
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null ;;
 dataset_card)
-  ( time timeout 480 python3 -P -m mjx_hj.cli dataset build --trajectories 5000 --out runs/ds_full --num-envs 1024 ) \
+  # the persistent compilation cache spares a resumed call on the same warm machine its ~130 s compile
+  export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+  ( time timeout 480 python3 -P -m mjx_hj.cli dataset build --trajectories 5000 --out runs/ds_full --num-envs "${2:-1024}" ) \
     > "$OUT/build_full.log" 2>&1
   grep -v "^dataset build \[" "$OUT/build_full.log"; grep "^dataset build \[" "$OUT/build_full.log" | awk 'NR % 20 == 0'
   timeout 60 python3 -P -m mjx_hj.cli dataset check runs/ds_full 2>&1 | tail -3
   python3 -P -m mjx_hj.cli dataset card runs/ds_full > "$OUT/card_full.md" 2>&1; cat "$OUT/card_full.md"
   cp runs/ds_full/index.csv runs/ds_full/dataset.json "$OUT"/ 2>/dev/null ;;
+dataset_parts)
+  for part in labels iteration segment; do
+    timeout 170 python3 -P -m mjx_hj.cli bench dataset --lanes 1024 --parts $part --warmup 2 --repeats 3 --json | tee -a "$OUT/parts.jsonl"
+  done
+  uptime ;;
 dataset_split)
   # Session 22 (H200): the physics alone is 0.33-0.44 s an iteration at 256 lanes, with or
   # without 14 view processes rendering beside it (so no GL contention), and session 19's
@@ -159,6 +173,6 @@ dataset_physics)
         --num-envs $lanes --cameras ) > "$OUT/physics_$lanes.log" 2>&1
     grep -v "^dataset build \[" "$OUT/physics_$lanes.log"; grep "^dataset build \[" "$OUT/physics_$lanes.log" | tail -2
   done ;;
-*) echo "unknown mode $mode: expected sweep, vl, distill, colours, bench, bench_sweep, dataset, dataset_card, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
+*) echo "unknown mode $mode: expected sweep, vl, distill, colours, bench, bench_sweep, dataset, dataset_card, dataset_parts, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
 esac
 ls -la "$OUT"

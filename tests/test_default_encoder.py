@@ -89,6 +89,31 @@ def test_shapes_mask_determinism_and_fail_closed(encoder, scenes):
         encoder.encode(views[:1], ["word " * 60], state[:1])
 
 
+def test_encode_texts_equals_encoding_each_text_list_whole(encoder, scenes):
+    """A VL Single set's encoding (the same views and state under each filter's text, one pass
+    of the image tower) is exactly what encoding each variant whole gives, the fail-closed NaN
+    row included; the GT encoder's fallback likewise; bad variants are clear errors."""
+    from mjx_hj.vl.encoders import GTEncoder
+
+    views = scenes.views[:3]
+    state = np.zeros((3, 9), np.float32)
+    state[1, 0] = np.nan
+    variants = [["avoid the moka pot"] * 3, ["avoid the wine bottle", "grasp the red cube", "avoid the milk box"]]
+    shared = encoder.encode_texts(views, variants, state)
+    for got, texts in zip(shared, variants, strict=True):
+        whole = encoder.encode(views, texts, state)
+        np.testing.assert_array_equal(got.tokens, whole.tokens)
+        np.testing.assert_array_equal(got.mask, whole.mask)
+    assert not np.allclose(shared[0].tokens[0], shared[1].tokens[0])
+    gt = GTEncoder(9)
+    (fallback,) = gt.encode_texts(None, [None], state)
+    np.testing.assert_array_equal(fallback.tokens, gt.encode(None, None, state).tokens)
+    with pytest.raises(ValueError, match="non-empty sequence of text lists"):
+        encoder.encode_texts(views, "avoid the moka pot", state)
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        encoder.encode_texts(views, [["avoid the moka pot"] * 2], state)
+
+
 def test_latents_retrieve_the_named_object_and_colour(encoder, scenes):
     """'the <object>' / 'something <colour>' ranks its scene first among 4 (chance 0.25)."""
     embeddings = encoder.image_embedding(scenes.views)

@@ -17,7 +17,7 @@ from mjx_hj.train.config import TrainConfig
 
 CHECKPOINTS = shipped.ROOT
 SHIPPED = [(p.parent.name, p.name) for p in shipped.filters()]
-BUDGET_MB = 25  # issue 5: all shipped checkpoints together
+BUDGET_MB = 80  # issue 13: all shipped weights together (GT and VL filters, the encoder); issue 5 had 25
 
 
 def first_grasps(traj) -> list:

@@ -167,6 +167,22 @@ def test_latents_depend_on_image_text_and_state_per_sample(encoders, arch):
 
 
 @pytest.mark.parametrize("arch", ARCHS)
+def test_encode_texts_equals_encoding_each_text_list_whole(encoders, arch):
+    """A VL Single set's encoding (one vision pass for the two-tower models, whole encodings for
+    PaliGemma's cross-attending prefix) is what encoding each variant whole gives."""
+    enc = encoders[arch]
+    views, texts, state = _inputs()
+    variants = [texts, ["avoid the green mug", "grasp the red cube"]]
+    shared = enc.encode_texts(views, variants, state)
+    assert len(shared) == 2
+    for got, variant in zip(shared, variants, strict=True):
+        whole = enc.encode(views, variant, state)
+        np.testing.assert_allclose(got.tokens, whole.tokens, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(got.mask, whole.mask)
+    assert not np.allclose(shared[0].tokens[0], shared[1].tokens[0])
+
+
+@pytest.mark.parametrize("arch", ARCHS)
 def test_pooling_of_real_latents(encoders, arch):
     enc = encoders[arch]
     out = enc.encode(*_inputs())

@@ -51,6 +51,7 @@ import functools
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from importlib import resources
 from typing import Any
 
@@ -59,7 +60,7 @@ import numpy as np
 from mjx_hj import shipped
 from mjx_hj.errors import UserError
 from mjx_hj.outputs import file_sha256
-from mjx_hj.vl.encoders import Encoder, TokenLatents, offline_transformers
+from mjx_hj.vl.encoders import Encoder, TokenLatents, check_batch, check_variants, offline_transformers
 from mjx_hj.vl.text_states import TEXT_STATES_FILE
 
 ENCODER_ID = "mjx-hj-default-v1"
@@ -344,9 +345,19 @@ class DefaultEncoder(Encoder):
         return tokens, mask
 
     def _encode(self, views: np.ndarray, texts: list[str], state: np.ndarray) -> TokenLatents:
+        return self._assemble(self.image_tokens(views), texts, state)
+
+    def encode_texts(self, views: Any, texts: Sequence[Any], robot_state: Any) -> list[TokenLatents]:
+        """``Encoder.encode_texts`` with one pass of the image tower: the image tokens do not read
+        the text (the towers meet only in the pooled heads, which encoding does not use)."""
+        checked = [check_batch(views, t, robot_state) for t in check_variants(texts)]
+        image = self.image_tokens(checked[0][0])
+        return [self._assemble(image, t, state) for _, t, state in checked]
+
+    def _assemble(self, image: np.ndarray, texts: list[str], state: np.ndarray) -> TokenLatents:
+        """Image tokens, then the text's, then the robot state's one token (see the module docstring)."""
         if state.shape[1] > TOKEN_DIM:
             raise ValueError(f"robot_state has {state.shape[1]} entries, more than the default encoder's {TOKEN_DIM}")
-        image = self.image_tokens(views)
         text, text_mask = self._text_tokens(texts)
         state_token = np.zeros((state.shape[0], 1, TOKEN_DIM), np.float32)
         state_token[:, 0, : state.shape[1]] = np.clip(state, -1.0, 1.0)

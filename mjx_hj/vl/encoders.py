@@ -176,6 +176,13 @@ def _as_texts(texts: Any) -> list[str]:
     return list(texts)
 
 
+def check_variants(texts: Any) -> list[Any]:
+    """``encode_texts``'s texts: a non-empty sequence of text lists (each checked by ``encode``)."""
+    if isinstance(texts, (str, bytes)) or not isinstance(texts, Sequence) or not len(texts):
+        raise ValueError(f"texts must be a non-empty sequence of text lists (one per variant), got {texts!r:.80}")
+    return list(texts)
+
+
 def _as_state(robot_state: Any) -> np.ndarray:
     state = np.asarray(robot_state)
     if state.ndim != 2 or not (np.issubdtype(state.dtype, np.floating) or np.issubdtype(state.dtype, np.integer)):
@@ -245,6 +252,14 @@ class Encoder(abc.ABC):
         if latents.tokens.shape != expected:  # a bug in a backend, not a user error
             raise AssertionError(f"{self.encoder_id} returned {latents.tokens.shape}, expected {expected}")
         return latents
+
+    def encode_texts(self, views: Any, texts: Sequence[Any], robot_state: Any) -> list[TokenLatents]:
+        """The same views and robot state under several texts: ``texts[k]`` holds B strings and
+        the result's entry k equals ``encode(views, texts[k], robot_state)`` (a VL Single set's
+        filters each read the row with their own constraint). Encoders whose image tokens do not
+        depend on the text compute them once; this fallback encodes every variant whole, which is
+        right for any encoder, cross-modal ones included."""
+        return [self.encode(views, t, robot_state) for t in check_variants(texts)]
 
     @abc.abstractmethod
     def _encode(self, views: np.ndarray | None, texts: list[str] | None, state: np.ndarray) -> TokenLatents:
@@ -520,6 +535,28 @@ class HFEncoder(Encoder):
                 tokens, mask = self._paligemma(pixels, texts, state, batch, num_views)
             else:
                 tokens, mask = self._two_towers(pixels, texts, state, batch, num_views)
+        return self._latents(tokens, mask, state)
+
+    def encode_texts(self, views: Any, texts: Sequence[Any], robot_state: Any) -> list[TokenLatents]:
+        """``Encoder.encode_texts``: SigLIP and CLIP run their vision tower once (the towers meet
+        only in the contrastive head); PaliGemma's prefix attends across image and text tokens,
+        so each of its variants is encoded whole."""
+        if self.model_type == "paligemma":
+            return super().encode_texts(views, texts, robot_state)
+        checked = [check_batch(views, t, robot_state) for t in check_variants(texts)]
+        views = checked[0][0]
+        with self._torch.no_grad():
+            vision = self._vision_tokens(self._pixels(views), *views.shape[:2])
+            out = []
+            for _, variant, state in checked:
+                text, text_mask = self._text_tokens(variant, state)
+                out.append(self._latents(np.concatenate([vision, text], axis=1),
+                                         np.concatenate([np.ones(vision.shape[:2], dtype=bool), text_mask], axis=1),
+                                         state))
+        return out
+
+    @staticmethod
+    def _latents(tokens: np.ndarray, mask: np.ndarray, state: np.ndarray) -> TokenLatents:
         tokens = tokens.astype(np.float32)
         bad_rows = ~np.all(np.isfinite(state), axis=1)
         tokens[bad_rows] = np.nan  # fail closed downstream: a NaN latent is unsafe
@@ -542,28 +579,38 @@ class HFEncoder(Encoder):
         return out.last_hidden_state.float().cpu().numpy(), mask
 
     def _two_towers(self, pixels, texts, state, batch: int, num_views: int):
-        torch = self._torch
+        vision = self._vision_tokens(pixels, batch, num_views)
+        text, text_mask = self._text_tokens(texts, state)
+        tokens = np.concatenate([vision, text], axis=1)
+        mask = np.concatenate([np.ones(vision.shape[:2], dtype=bool), text_mask], axis=1)
+        return tokens, mask
+
+    def _vision_tokens(self, pixels, batch: int, num_views: int) -> np.ndarray:
+        """A two-tower model's image tokens [B, V * tokens_per_view, token_dim] (zero-padded)."""
         model = self.model
         vision = model.vision_model(pixel_values=pixels).last_hidden_state
+        if self.model_type == "clip":
+            vision = model.visual_projection(model.vision_model.post_layernorm(vision))
+        # siglip: the post-layernormed vision states as they are
+        vision = vision.float().cpu().numpy().reshape(batch, num_views * self.tokens_per_view, -1)
+        return np.pad(vision, ((0, 0), (0, 0), (0, self._token_dim - vision.shape[-1])))
+
+    def _text_tokens(self, texts: list[str], state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A two-tower model's prompt tokens [B, max_text_tokens, token_dim] (zero-padded) and mask."""
+        torch = self._torch
+        model = self.model
         ids, text_mask = self._text_ids(self._prompts(texts, state, action_cue=False), add_bos=False)
         input_ids = torch.as_tensor(ids, device=self.device)
         if self.model_type == "clip":
-            vision = model.visual_projection(model.vision_model.post_layernorm(vision))
             text = model.text_model(
                 input_ids=input_ids, attention_mask=torch.as_tensor(text_mask.astype(np.int64), device=self.device)
             ).last_hidden_state
             text = model.text_projection(text)
-        else:  # siglip: post-layernormed vision states; text as trained (no attention mask) + head
+        else:  # siglip: text as trained (no attention mask) + head
             text = model.text_model(input_ids=input_ids).last_hidden_state
             text = model.text_model.head(text)
-        vision = vision.float().cpu().numpy().reshape(batch, num_views * self.tokens_per_view, -1)
         text = text.float().cpu().numpy()
-        width = self._token_dim
-        vision = np.pad(vision, ((0, 0), (0, 0), (0, width - vision.shape[-1])))
-        text = np.pad(text, ((0, 0), (0, 0), (0, width - text.shape[-1])))
-        tokens = np.concatenate([vision, text], axis=1)
-        mask = np.concatenate([np.ones(vision.shape[:2], dtype=bool), text_mask], axis=1)
-        return tokens, mask
+        return np.pad(text, ((0, 0), (0, 0), (0, self._token_dim - text.shape[-1]))), text_mask
 
 
 def make_encoder(

@@ -139,14 +139,21 @@ class VLObserver:
         (the rows' views and robot state, encoded with ``one_hot(k)``'s constraint as the text:
         what filter ``k`` was trained on: ``mjx_hj.train.offline``'s member rows), then
         the rows' own multi-hot, which says which filters are active
-        (:func:`mjx_hj.safety_filter.member_views` reads it back)."""
+        (:func:`mjx_hj.safety_filter.member_views` reads it back). The K texts go through one
+        ``encoder.encode_texts`` call, so an encoder whose image tokens do not read the text
+        encodes the views once, not K times."""
         from mjx_hj.safety_filter import single_filter_observation  # the GT sets' view of filter k
+        from mjx_hj.vl.latents import encoder_input
 
         obs = np.asarray(obs, np.float32)
         size = self.task_env.constraint_size
-        zs = [self.filter_input(self.encode(views, np.asarray(single_filter_observation(obs, k, size))))
-              for k in range(size)]
-        return np.concatenate(zs + [obs[:, -size:]], axis=1)
+        members = [np.asarray(single_filter_observation(obs, k, size)) for k in range(size)]
+        if self.needs_views:  # the robot state reads the observation's robot prefix, not its code
+            latents = self.encoder.encode_texts(views, [self._texts(member) for member in members],
+                                                encoder_input(self.encoder, self.task_env, obs))
+        else:  # gt: the member observation itself is the encoder's input
+            latents = [self.encode(views, member) for member in members]
+        return np.concatenate([self.filter_input(z) for z in latents] + [obs[:, -size:]], axis=1)
 
     def __call__(self, states: Any) -> np.ndarray:
         """float32 filter input for a batch of env States (leading batch axis)."""
