@@ -22,8 +22,11 @@
 #          OC 0.84 in 546 s, shipped; Safe Wipe wiped 0.38 at CR 0.24 and probe CR 0.84, not
 #          shipped; session 26: Stack Blocks-4 SR 0.06 / OC 0.70 in 517 s, shipped);
 #          TRAIN_EXTRA="--filter single" trains a VL Single set instead (its evaluation composes
-#          the filters, each on its own constraint's encoding: session 28), never run on a GPU:
-#          `TRAIN_EXTRA="--filter single" bash scripts/gpu_ready_call.sh vl stack_blocks_3 modality`;
+#          the filters, each on its own constraint's encoding: session 28). Session 29 (H200):
+#          `TRAIN_EXTRA="--filter single --distill-from checkpoints/stack_blocks_3/general" bash
+#          scripts/gpu_ready_call.sh vl stack_blocks_3 modality` in 569 s (latents ~236 s, training
+#          32 s; cut in its evaluation, which the CPU ran: SR 0.50 / OC 0.90, shipped as
+#          checkpoints/stack_blocks_3/vl_single); the same for safe_grab or stack_blocks_4 next;
 #   distill TASK TAUS: the VL pipeline of TASK (modality pooling) distilling checkpoints/TASK/general
 #          once per critic expectile in TAUS (comma-separated, e.g. 0.2,0.5: `--distill-expectile`,
 #          session 26) on one latent build (each training ~45 s), then the main evaluations in
