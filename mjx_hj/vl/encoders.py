@@ -549,10 +549,7 @@ class HFEncoder(Encoder):
             vision = self._vision_tokens(self._pixels(views), *views.shape[:2])
             out = []
             for _, variant, state in checked:
-                text, text_mask = self._text_tokens(variant, state)
-                out.append(self._latents(np.concatenate([vision, text], axis=1),
-                                         np.concatenate([np.ones(vision.shape[:2], dtype=bool), text_mask], axis=1),
-                                         state))
+                out.append(self._latents(*self._joined(vision, *self._text_tokens(variant, state)), state))
         return out
 
     @staticmethod
@@ -579,8 +576,11 @@ class HFEncoder(Encoder):
         return out.last_hidden_state.float().cpu().numpy(), mask
 
     def _two_towers(self, pixels, texts, state, batch: int, num_views: int):
-        vision = self._vision_tokens(pixels, batch, num_views)
-        text, text_mask = self._text_tokens(texts, state)
+        return self._joined(self._vision_tokens(pixels, batch, num_views), *self._text_tokens(texts, state))
+
+    @staticmethod
+    def _joined(vision: np.ndarray, text: np.ndarray, text_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A two-tower model's token sequence: the image tokens, then the prompt's (with its mask)."""
         tokens = np.concatenate([vision, text], axis=1)
         mask = np.concatenate([np.ones(vision.shape[:2], dtype=bool), text_mask], axis=1)
         return tokens, mask
