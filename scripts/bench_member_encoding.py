@@ -15,25 +15,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import mjx_hj  # noqa: F401  (XLA flags before jax)
 import jax
 import numpy as np
 
 from mjx_hj.envs import make
-from mjx_hj.hardware import describe, hardware_info
+from mjx_hj.hardware import best_time_s, describe, hardware_info
 from mjx_hj.vl.encoders import Encoder
 from mjx_hj.vl.observe import VLObserver
 
 
 def best_ms(call, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - start)
-    return 1000.0 * min(times)
+    """Best of ``repeats`` calls after a warm-up, in ms (``mjx_hj.hardware.best_time_s``)."""
+    return 1000.0 * best_time_s(lambda _: call(), None, repeats)[0]
 
 
 def main() -> None:
@@ -52,7 +47,7 @@ def main() -> None:
                     single_members=env.constraint_size) as observer:
         views, obs = observer.render(states), np.asarray(states.obs)
         encoder = observer.encoder
-        shared = observer.member_inputs(views, obs)  # warm-up (compiles the image tower)
+        shared = observer.member_inputs(views, obs)
         shared_ms = best_ms(lambda: observer.member_inputs(views, obs), args.repeats)
         encoder.encode_texts = lambda v, t, s: Encoder.encode_texts(encoder, v, t, s)  # the fallback
         per_filter = observer.member_inputs(views, obs)
