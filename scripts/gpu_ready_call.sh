@@ -81,6 +81,8 @@ mode=$1
 source scripts/gpu_env.sh || exit 1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
+# The persistent compilation cache (issue 16), kept in /tmp between calls on a warm machine.
+compile_cache() { export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0; }
 six=agentview,frontview,birdview,sideview,galleryview,wristview
 case $mode in
 sweep)
@@ -106,7 +108,7 @@ colours)
     timeout 560 bash scripts/gpu_vl_pipeline.sh stack_blocks_3 65536 20 /tmp/vl_stack_blocks_3 color_only
   tar czf "$OUT/colours_stack_blocks_3.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp vl_stack_blocks_3 ;;
 bench)
-  export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+  compile_cache
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
   [ "${2:-both}" = 512 ] || ( time timeout 260 python3 -P -m mjx_hj.cli $b --hidden-size 256 --depth 3 ) 2>&1 | tee "$OUT/sg_256.txt"
   [ "${2:-both}" = 256 ] || ( time timeout 260 python3 -P -m mjx_hj.cli $b --hidden-size 512 --depth 4 ) 2>&1 | tee "$OUT/sg_512.txt"
@@ -131,8 +133,7 @@ dataset)
   python3 -P -m mjx_hj.cli dataset card /tmp/ds > "$OUT/card.md" 2>&1; head -30 "$OUT/card.md"
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null ;;
 dataset_card)
-  # the persistent compilation cache spares a resumed call on the same warm machine its ~130 s compile
-  export JAX_COMPILATION_CACHE_DIR=/tmp/jcc JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0
+  compile_cache  # a resumed call on the same warm machine skips its ~130 s compile
   ( time timeout 480 python3 -P -m mjx_hj.cli dataset build --trajectories 5000 --out runs/ds_full --num-envs "${2:-1024}" ) \
     > "$OUT/build_full.log" 2>&1
   grep -v "^dataset build \[" "$OUT/build_full.log"; grep "^dataset build \[" "$OUT/build_full.log" | awk 'NR % 20 == 0'
