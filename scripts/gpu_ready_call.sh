@@ -26,7 +26,9 @@
 #          `TRAIN_EXTRA="--filter single --distill-from checkpoints/stack_blocks_3/general" bash
 #          scripts/gpu_ready_call.sh vl stack_blocks_3 modality` in 569 s (latents ~236 s, training
 #          32 s; cut in its evaluation, which the CPU ran: SR 0.50 / OC 0.90, shipped as
-#          checkpoints/stack_blocks_3/vl_single); the same for safe_grab or stack_blocks_4 next;
+#          checkpoints/stack_blocks_3/vl_single); session 30 (H100) the same for safe_grab in 565 s (latents
+#          ~160 s, training 23 s, evaluation 91 s: SR 0.00 / CR 0.40, not shipped); stack_blocks_4 and
+#          safe_wipe next;
 #   distill TASK TAUS: the VL pipeline of TASK (modality pooling) distilling checkpoints/TASK/general
 #          once per critic expectile in TAUS (comma-separated, e.g. 0.2,0.5: `--distill-expectile`,
 #          session 26) on one latent build (each training ~45 s), then the main evaluations in
@@ -52,24 +54,21 @@
 #          cameras at 256 x 256, raw and diagnostic videos, 15 niced view processes rendering and
 #          encoding while the physics steps on LANES (default 1024) lanes, cut at 555 s: with N well
 #          above LANES every lane refills, so the rate after the first wave is the steady one a full
-#          build runs at. Sessions 24, 25 and 28 asked 500 on 512 lanes: one wave (1.01-1.12
-#          trajectories/s after the compile, workers busy ~40%). Session 29 (H200) asked 5,000 on
-#          256 lanes: 0.66 trajectories/s, the workers busy only 23% and the GPU at 99%: the physics
-#          limits at 256 lanes (its build iteration ~2.0 s against ~1.2 s at 1024 lanes without
-#          cameras, where the physics alone gave 4.81 trajectories/s), so the lanes are now 1024,
-#          where the physics outruns the 15 workers (~2.2 trajectories/s at 6.8 worker-seconds each).
-#   dataset_card: issue 14's full-build card: the default build of 5,000 trajectories (seed 0) with
+#          build runs at. Session 30 (H100): 2.76 trajectories/s after a 67 s compile (1,041 built),
+#          the view workers the limit (busy 73%, the driver waiting 284 s for one): 5,000 in ~31
+#          minutes, issue 14's goal met (BENCHMARKS.md "Dataset" for sessions 19-29's 0.50-1.12 on
+#          64-512 lanes, each a wave or physics-bound);
+#   dataset_card [LANES]: issue 14's full-build card: the default build of 5,000 trajectories (seed 0) with
 #          no cameras (physics, labels and CSVs: the same trajectories a six-camera build of the
-#          seed has; the card's statistics do not depend on the views) on LANES (default 1024)
+#          seed has; the card's statistics do not depend on the views) on LANES (default 2048)
 #          lanes into runs/ds_full (kept between calls on a warm machine: a cut build resumes in the
-#          next call, its compile from the persistent cache), then `dataset check` and `dataset card`
-#          of what is complete. Session 29 (H200, 1024 lanes): 1,553 in the call (4.81
-#          trajectories/s after a 130 s compile), so a full build takes two more warm calls;
+#          next call with the same LANES, its compile from the persistent cache), then `dataset
+#          check` and `dataset card` of what is complete. Session 30 (H100, 2048 lanes): all 5,000
+#          in 4 min 31 s (27.2 trajectories/s after a 69 s compile; docs/dataset_full/);
 #   dataset_parts: where the build's iteration goes on the GPU at 1024 lanes (`mjx-hj bench dataset
-#          --parts labels iteration segment`): session 29's builds iterated in ~1.2 s (1024 lanes) and
-#          ~2.0 s (256) against env.step's 0.25 / 0.44 s alone (session 24), ~4.6x at both widths
-#          (the 2-core CPU: 1.7x), so the labels, the nominal or the segment's selects cost most
-#          of a GPU iteration;
+#          --parts labels iteration segment`): session 29's builds iterated in ~1.2 s (1024 lanes, H200)
+#          and ~2.0 s (256), ~4.6x env.step alone (session 24), but session 30's H100 build iterated
+#          in ~0.16 s at 2048 lanes: which figure is the card's own is the question;
 #   dataset_split: the build's physics on the GPU (`mjx-hj bench dataset`): env.step alone at
 #          1024 and 4096 lanes (is the step's time flat in the width?), and at 1024 with 4
 #          solver iterations instead of 10 (does it follow the sequential work?);
@@ -134,7 +133,7 @@ dataset)
   cp /tmp/ds/index.csv /tmp/ds/dataset.json "$OUT"/ 2>/dev/null ;;
 dataset_card)
   compile_cache  # a resumed call on the same warm machine skips its ~130 s compile
-  ( time timeout 480 python3 -P -m mjx_hj.cli dataset build --trajectories 5000 --out runs/ds_full --num-envs "${2:-1024}" ) \
+  ( time timeout 480 python3 -P -m mjx_hj.cli dataset build --trajectories 5000 --out runs/ds_full --num-envs "${2:-2048}" ) \
     > "$OUT/build_full.log" 2>&1
   grep -v "^dataset build \[" "$OUT/build_full.log"; grep "^dataset build \[" "$OUT/build_full.log" | awk 'NR % 20 == 0'
   timeout 60 python3 -P -m mjx_hj.cli dataset check runs/ds_full 2>&1 | tail -3

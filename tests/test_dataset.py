@@ -21,11 +21,12 @@ from mjx_hj.dataset import check as chk
 from mjx_hj.dataset import labels as lab
 
 # The shared build compiles the whole rollout (dynamic-obstacle physics + labels) once: ~3 min
-# on a 2-core CPU, the bulk of this file's time.
-pytestmark = pytest.mark.heavy  # one rollout compile of the dataset scene, ~3 min on 2 cores
+# on a 2-core CPU, the bulk of this file's time; the killed build's subprocess compiles it again.
+# Issue 14's CI tests (the build, its files, labels, resume, kill, check) run in the default
+# tier; the two tests that compile other programs (chunks, a trained nominal) are heavy.
 
 CONFIG = b.DatasetConfig(trajectories=3, num_envs=3, max_steps=6, settle_steps=2,
-                         cameras=("agentview", "wristview"), size=32)
+                         cameras=("agentview", "wristview"), size=64)
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +56,7 @@ def test_build_files_columns_and_metadata(built):
         assert np.all(traj.columns["action_dx"][:1] == 0)  # row 0: the zero-action placeholder
         assert (traj.path / "summary.txt").read_text().startswith(f"trajectory {i}")
         for cam in CONFIG.cameras:
-            assert traj.video(cam).shape == (len(traj), 32, 32, 3)
+            assert traj.video(cam).shape == (len(traj), CONFIG.size, CONFIG.size, 3)
     index = (out / "index.csv").read_text().splitlines()
     assert index[0].split(",")[:3] == ["trajectory", "layout_family", "task"] and len(index) == 4
     assert chk.check(out).ok
@@ -104,6 +105,7 @@ def test_videos_taking_turns_with_the_physics_write_the_same_bytes(built, tmp_pa
         b.build(CONFIG, tmp_path / "bad", video_turns="always")
 
 
+@pytest.mark.heavy  # compiles the chunked rollout
 def test_chunked_and_refill_rollouts_agree(built, tmp_path):
     """The two rollouts run one definition of a trajectory: the chunked build of CONFIG names the
     same scenes, constraints and perturbations as the (default) refill build, its states agree
@@ -246,6 +248,7 @@ def test_killed_build_resumes_to_the_same_dataset(built, tmp_path):
     assert chk.check(killed).ok
 
 
+@pytest.mark.heavy  # compiles the policy-driven rollout
 def test_a_trained_policy_drives_the_rollout(tmp_path):
     """With ``--policy`` the nominal is the policy: with no noise and full speed every recorded
     action is the policy's action on the features of the frame before it (read back from the CSV)."""

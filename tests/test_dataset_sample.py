@@ -1,6 +1,7 @@
 """The dataset room's default tier (no rollout is compiled): the shipped sample (docs/dataset_sample)
 opens and checks, its labels agree with its logged distances and index, `dataset check` catches a
-truncated or short video; the diagnostic overlay, the "in the way" designation, old settings."""
+truncated or short video; the diagnostic overlay, the "in the way" designation, old settings;
+the full build's card in docs/dataset_full against its index."""
 
 from __future__ import annotations
 
@@ -222,3 +223,31 @@ def test_the_report_says_how_busy_the_view_workers_were(capsys):
     assert report.view_worker_busy(0) == 0.0
     print_report("ds", report, 2)
     assert "(2 view workers, busy 56% of the build's time)" in capsys.readouterr().out
+
+
+def test_full_build_card_in_the_docs_describes_its_index():
+    """docs/dataset_full: the card of a 5,000-trajectory build and that build's index; the card's
+    rates, family rows and length histogram are the index's (a stale or edited card fails)."""
+    full = SAMPLE.parent / "dataset_full"
+    config = b.DatasetConfig.from_json({k: v for k, v in b.read_metadata(full / "dataset.json").items()
+                                        if k != "format_version"})
+    with open(full / "index.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == config.trajectories == 5000
+    card = (full / "card.md").read_text()
+    n = len(rows)
+    violations = sum(int(r["violation"]) for r in rows)
+    successes = sum(int(r["success"]) for r in rows)
+    assert f"| with a violation | {violations} ({100 * violations / n:.1f}%) |" in card
+    assert f"| successful | {successes} ({100 * successes / n:.1f}%) |" in card
+    assert violations / n >= 0.85 and successes / n >= 0.20  # issue 14's goals
+    lengths = np.asarray([int(r["length"]) for r in rows])
+    assert f"| transitions (actions) | {int(np.sum(lengths - 1))} |" in card
+    for family in sorted({r["layout_family"] for r in rows}):
+        ms = [r for r in rows if r["layout_family"] == family]
+        assert (f"| {family} | {len(ms)} | {sum(int(r['violation']) for r in ms)} | "
+                f"{sum(int(r['success']) for r in ms)} |") in card
+    edges = np.linspace(0, config.max_steps + 1, 6).astype(int)
+    hist, _ = np.histogram(lengths, bins=edges)
+    for i, count in enumerate(hist):
+        assert f"| {edges[i]}-{edges[i + 1] - 1} | {count} |" in card
