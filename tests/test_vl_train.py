@@ -25,6 +25,7 @@ from mjx_hj import envs
 from mjx_hj.cli import main
 from mjx_hj.train.checkpoint import CheckpointError
 from mjx_hj.train.config import TrainConfig
+from mjx_hj.train.distill import teacher_q
 from mjx_hj.train.offline import OfflineSource, check_source, load_table, train_offline
 from mjx_hj.trained import check_encoder, init_params, load, read_spec
 from mjx_hj.vl.latents import LatentBuildConfig, build_latents
@@ -207,14 +208,17 @@ def test_single_filters_train_on_their_own_constraint(latents, env, tmp_path):
         table.member_rows(np.zeros((1, env.constraint_size), np.float32), tuple(env.vocabulary), (0,))
 
 
-def test_distillation_moves_the_critic_to_the_teacher(latents, env, tmp_path):
-    source = OfflineSource(str(latents / "tokens"), distill_from=str(TEACHER))
+@pytest.mark.parametrize("kind", ["general", "single"])
+def test_distillation_moves_the_critic_to_the_teacher(latents, env, tmp_path, kind):
+    """A General teacher, or the GT Single set composed (its value: the lowest named filter's)."""
+    teacher_path = TEACHER.parent / kind
+    source = OfflineSource(str(latents / "tokens"), distill_from=str(teacher_path))
     table = load_table(source, env, "safe_grab")
-    teacher = load(TEACHER)
+    teacher = load(teacher_path)
     rows = np.flatnonzero(table.valid)
     obs, z = jnp.asarray(table.obs[rows], jnp.float32), jnp.asarray(table.z[rows], jnp.float32)
     action = jnp.asarray(table.action[rows], jnp.float32)
-    target = np.asarray(teacher.q(obs, action))
+    target = np.asarray(teacher_q(teacher, obs, action))
 
     def error(student) -> float:
         return float(np.mean(np.abs(np.asarray(student.q(z, action)) - target)))
@@ -224,7 +228,7 @@ def test_distillation_moves_the_critic_to_the_teacher(latents, env, tmp_path):
     fresh = student.replace(actor_params=actor_params, critic_params=critic_params)
     assert error(student) < 0.5 * error(fresh), (error(student), error(fresh))
     recorded = json.loads(read_spec(tmp_path / "d" / "filter").config_json)["offline"]["distill_from"]
-    assert recorded == {"path": os.path.abspath(TEACHER), "params_sha256": teacher.spec.params_sha256,
+    assert recorded == {"path": os.path.abspath(teacher_path), "params_sha256": teacher.spec.params_sha256,
                         "expectile": 0.5}
 
 

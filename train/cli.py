@@ -299,7 +299,8 @@ def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAc
                             help="the filter's pooling (default mean; modality: a mean per modality, on "
                                  "modality or token latents; attention needs token latents)")
             vl.add_argument("--distill-from", default=None, metavar="FILTER",
-                            help="distil this GT General filter instead of SAC-HJ (a baseline)")
+                            help="distil this GT filter instead of SAC-HJ (a baseline): a General filter, or a Single "
+                                 "set composed as the runtime filter composes it")
             vl.add_argument("--distill-expectile", type=float, default=None, metavar="TAU",
                             help="with --distill-from: the critic regresses this expectile of the teacher's "
                                  "value (default 0.5, the squared error; below 0.5 errs on the safe side)")

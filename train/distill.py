@@ -1,7 +1,11 @@
 """Distillation of a GT filter into a VL filter on cached latents (a baseline beyond the paper).
 
 The student (the VL actor and twin critic, on ``z`` of the latents) regresses the teacher (a
-trained GT General filter, on the same rows' GT observations ``o``) instead of the HJ target;
+trained GT filter, on the same rows' GT observations ``o``) instead of the HJ target. The teacher
+is a General filter or a GT Single set, composed as the runtime filter composes it: the value of
+a constraint is the lowest of its named slots' filters' values (``teacher_q``), the policy that of
+the named filter with the lowest value (``teacher_policy``). On the ``gt`` encoder's latents
+(``z = o``) a General student of a Single set is a General filter trained to act as the set;
 everything else (epochs, sampling, excluded rows, checkpoints, logs, the saved filter) is
 :mod:`mjx_hj.train.offline`'s. Where the teacher is right, the student needs no bootstrapping
 through its own (noisier) values; where it is wrong, the student is too: compare with SAC-HJ
@@ -18,22 +22,53 @@ import jax.numpy as jnp
 import optax
 
 from mjx_hj.envs.base import Env
-from mjx_hj.networks import Actor, TwinCritic, sample_action
-from mjx_hj.safety_filter import pass_through
+from mjx_hj.networks import Actor, TwinCritic, mean_action, sample_action
+from mjx_hj.safety_filter import member_views, pass_through
 from mjx_hj.train.config import Hyper
 from mjx_hj.train.sac_hj import TrainingState, optimizer_step, optimizers
 from mjx_hj.trained import TrainedFilter, load
 
 
 def load_teacher(path: str | os.PathLike, env: Env, task: str) -> TrainedFilter:
-    """The GT General filter at ``path``, for ``task`` and ``env``'s sizes (load's errors name
-    each difference)."""
-    return load(path, task=task, obs_mode="gt", kind="general", obs_size=env.observation_size,
-                action_size=env.action_size)
+    """The GT General filter or GT Single set at ``path``, for ``task`` and ``env``'s sizes
+    (load's errors name each difference; a Single set has one filter per constraint slot)."""
+    teacher = load(path, task=task, obs_mode="gt", obs_size=env.observation_size, action_size=env.action_size)
+    if teacher.spec.kind == "single" and teacher.spec.n_filters != env.constraint_size:
+        raise ValueError(f"the Single set at {path} has {teacher.spec.n_filters} filters; composing it for "
+                         f"{task} needs one per constraint slot ({env.constraint_size})")
+    return teacher
 
 
-def _teacher_policy(teacher: TrainedFilter, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-    return teacher.spec.actor().apply(teacher.actor_params, obs)
+def _members(teacher: TrainedFilter, obs: jax.Array) -> tuple[list[TrainedFilter], list[jax.Array], jax.Array]:
+    """A Single set's filters, what each reads of ``obs`` [B, O] and which slots ``obs`` names [K, B]."""
+    k = teacher.spec.n_filters
+    named = jnp.moveaxis(obs[..., -k:] > 0.5, -1, 0)
+    return [teacher.single(i) for i in range(k)], member_views(obs, k), named
+
+
+def teacher_q(teacher: TrainedFilter, obs: jax.Array, actions: jax.Array) -> jax.Array:
+    """``Q_T(o, a)`` [..., B] for ``actions`` [..., B, A]: a General teacher's conservative twin; a
+    Single set's lowest over the slots ``o`` names (``min_{k: c_k = 1} Q_k(o_k, a)``, ``o_k`` with
+    ``one_hot(k)`` as the code: what each filter of the composition reads)."""
+    if teacher.spec.kind == "general":
+        return teacher.q(obs, actions)
+    members, views, named = _members(teacher, obs)
+    q = jnp.stack([m.q(v, actions) for m, v in zip(members, views)])  # [K, ..., B]
+    named = named.reshape(named.shape[:1] + (1,) * (q.ndim - 2) + named.shape[1:])  # [K, 1.., B]
+    return jnp.min(jnp.where(named, q, jnp.inf), axis=0)
+
+
+def teacher_policy(teacher: TrainedFilter, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(mu, log_std)`` [B, A] of the teacher's actor: a Single set's named filter whose value
+    ``V_k(o_k) = Q_k(o_k, tanh mu_k)`` is lowest (the constraint that binds most)."""
+    if teacher.spec.kind == "general":
+        return teacher.spec.actor().apply(teacher.actor_params, obs)
+    members, views, named = _members(teacher, obs)
+    policies = [m.spec.actor().apply(m.actor_params, v) for m, v in zip(members, views)]
+    values = jnp.stack([m.q(v, mean_action(mu)) for m, v, (mu, _) in zip(members, views, policies)])  # [K, B]
+    chosen = jnp.argmin(jnp.where(named, values, jnp.inf), axis=0)  # [B]
+    pick = lambda xs: jnp.take_along_axis(jnp.stack(xs), chosen[None, :, None], axis=0)[0]  # noqa: E731
+    return pick([p[0] for p in policies]), pick([p[1] for p in policies])
 
 
 SQUARED_ERROR_EXPECTILE = 0.5  # the tau whose L_tau is the plain squared error (the default)
@@ -67,15 +102,16 @@ def make_distill_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int
             L_Q = sum_i E[L_tau(Q_T(o, a) - Q_i(z, a)) + L_tau(Q_T(o, a_T) - Q_i(z, a_T))],
             L_tau(u) = 2 |tau - 1(u < 0)| u^2   (tau = 0.5: the squared error),
             a: the dataset's action, a_T ~ pi_T(. | o) (pass-through entries from a_nom),
-            Q_T = min_j Q_T,j (the teacher's twin minimum, as its filter uses it).
+            Q_T = min_j Q_T,j (the teacher's twin minimum, as its filter uses it; a Single set's
+            lowest over the named slots, ``teacher_q``).
 
         Returns ``(loss, (q, target))`` on the dataset actions."""
         t, teacher = batch.transition, batch.teacher
-        mu_t, log_std_t = _teacher_policy(teacher, batch.gt_obs)
+        mu_t, log_std_t = teacher_policy(teacher, batch.gt_obs)
         teacher_action, _ = sample_action(mu_t, log_std_t, key)
         teacher_action = pass_through(teacher_action, t.nominal, passthrough)
         actions = jnp.stack([t.action, teacher_action])  # [2, B, A]
-        target = jax.lax.stop_gradient(teacher.q(batch.gt_obs, actions))  # [2, B]
+        target = jax.lax.stop_gradient(teacher_q(teacher, batch.gt_obs, actions))  # [2, B]
         q = critic.apply(critic_params, t.obs, actions)  # [2, B, n_critics]
         error = target[..., None] - q
         loss = jnp.sum(jnp.mean(expectile_weight(error, expectile) * error ** 2, axis=(0, 1)))
@@ -88,7 +124,7 @@ def make_distill_losses(actor: Actor, critic: TwinCritic, passthrough: tuple[int
 
         (the spread too, so the student's samples, the filter's candidates, spread like the teacher's)."""
         mu, log_std = actor.apply(actor_params, batch.transition.obs)
-        mu_t, log_std_t = jax.lax.stop_gradient(_teacher_policy(batch.teacher, batch.gt_obs))
+        mu_t, log_std_t = jax.lax.stop_gradient(teacher_policy(batch.teacher, batch.gt_obs))
         steer = jnp.ones(mu.shape[-1]).at[jnp.asarray(passthrough, jnp.int32)].set(0.0) if passthrough \
             else jnp.ones(mu.shape[-1])
         error = (jnp.tanh(mu) - jnp.tanh(mu_t)) ** 2 + (log_std - log_std_t) ** 2

@@ -76,7 +76,7 @@ class OfflineSource:
     latents: str | tuple[str, ...]
     pooling: str = "mean"  # the filter's pooling: mjx_hj.vl.pooling.POOLINGS
     encoder: str | None = None  # the encoder spec the caller expects (None: the latents' own)
-    distill_from: str | None = None  # a GT General filter to distil (mjx_hj.train.distill)
+    distill_from: str | None = None  # a GT General filter or Single set to distil (mjx_hj.train.distill)
     distill_expectile: float = SQUARED_ERROR_EXPECTILE  # the distilled critic's regression expectile
 
     def __post_init__(self):

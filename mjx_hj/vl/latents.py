@@ -348,7 +348,7 @@ class Behaviour:
         for t in range(self.steps):
             seconds["physics"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            views = pool.render(state)
+            views = pool.render(state) if observer.needs_views else None  # gt reads no views
             seconds["render"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             tokens = observer.encode(views, np.asarray(state.obs))
@@ -601,7 +601,8 @@ def build_latents(
 
     Shard ``i`` runs ``shard_size / (num_envs * steps)`` segments, segment ``j`` from
     :func:`segment_key` ``(seed, i, j)``, renders :data:`~mjx_hj.envs.render.FILTER_VIEWS` of
-    every row's state with one :class:`~mjx_hj.envs.views.ViewPool` of ``workers`` processes,
+    every row's state (for an encoder that reads views: not ``gt``) with one
+    :class:`~mjx_hj.envs.views.ViewPool` of ``workers`` processes,
     encodes them in fixed batches of ``encode_batch`` (text: the row's constraint text; robot
     state: :func:`normalised_robot_state`, or the GT observation for ``gt``), pools (mean) or
     keeps the tokens, and writes float16 arrays. Finished shards (recorded, hash-matching) are
@@ -668,7 +669,7 @@ def build_latents(
             "pooling": config.pooling,
             "render": {"size": list(size), "cameras": list(cameras), "multisamples": config.multisamples,
                        "gl_backend": os.environ.get("MUJOCO_GL") or "default",
-                       "note": "views are rendered for every row; the gt encoder does not read them"},
+                       "note": "views are rendered for every row of an encoder that reads them (the gt encoder reads none)"},
             "behaviour": {"mixture": behaviour.mixture, "note": behaviour.mixture_note,
                           "filter": (None if behaviour.filter_path is None else
                                      os.path.abspath(config.behaviour_filter) if behaviour.vl else
@@ -785,7 +786,7 @@ def _build_shard(config, observer, behaviour, pool, layout, index, final, progre
             t0 = time.perf_counter()
             state = types.SimpleNamespace(**{k: flat[k][first:last] for k in
                                              ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "time")})
-            views = pool.render(state)
+            views = pool.render(state) if observer.needs_views else None  # gt reads no views
             seconds["render"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             stored = _stored_latents(config, observer, observer.encode(views, flat["obs"][first:last]))
