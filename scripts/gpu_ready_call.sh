@@ -45,6 +45,14 @@
 #          in distribution. Session 28 (H100): the call ran out in the main evaluation (the
 #          latents' three process start-ups, ~70 s each); on the CPU: OOD OC 0.10-0.22 against
 #          the shipped filter's 0.04-0.08, in distribution SR 0.34 / OC 0.86 (shipped 0.48 / 0.84);
+#   student [TASK]: issue 16's "General >= Single" lever at GPU scale: a General filter distilled
+#          from checkpoints/TASK/single (default safe_wipe) composed as the runtime filter composes it,
+#          on 524,288 gt latents (the GT observation: no views rendered since session 30), expectiles
+#          0.5 and 0.3, 40,000 gradient steps of 1024 each, then tau 0.5's main evaluation while the
+#          call lasts (the CPU evaluates the rest and the probes). Session 30 on the 2-core CPU
+#          (131,072 rows, 12,000 steps of 512): wiped 0.515 at CR 0.28 (mean teacher error 0.001,
+#          half the filter's threshold), tau 0.2 0.412 / 0.12 (RESULTS.md "A General filter distilled
+#          from the Single set"): does 4x the rows and 7x the steps close the margin's error?
 #   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
@@ -74,7 +82,7 @@
 #          solver iterations instead of 10 (does it follow the sequential work?);
 #   dataset_physics: the same build with no cameras (physics and CSVs only) at 64 and at 256
 #          lanes, 240 s each (compile included).
-# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | colours | bench [256|512] | bench_sweep | dataset [N] [LANES] | dataset_card [LANES] | dataset_parts | dataset_split | dataset_turns | dataset_physics
+# Usage (device): bash scripts/gpu_ready_call.sh sweep | vl [TASK] [POOLING] [REACH] | distill TASK TAUS | colours | student [TASK] | bench [256|512] | bench_sweep | dataset [N] [LANES] | dataset_card [LANES] | dataset_parts | dataset_split | dataset_turns | dataset_physics
 set -u
 mode=$1
 source scripts/gpu_env.sh || exit 1
@@ -106,6 +114,19 @@ colours)
     TRAIN_EXTRA="--distill-from checkpoints/stack_blocks_3/general" LATENTS_EXTRA="--exploration-noise-spread 1" \
     timeout 560 bash scripts/gpu_vl_pipeline.sh stack_blocks_3 65536 20 /tmp/vl_stack_blocks_3 color_only
   tar czf "$OUT/colours_stack_blocks_3.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp vl_stack_blocks_3 ;;
+student)
+  task=${2:-safe_wipe}; out=/tmp/student_$task; t0=$(date +%s)
+  ( time timeout 240 python3 -P -m mjx_hj.cli latents --task "$task" --encoder gt --pooling mean --transitions 524288 \
+      --num-envs 2048 --steps 64 --shard-size 131072 --exploration-noise-spread 1 --workers 0 --out "/tmp/lat_gt_$task" ) 2>&1 | tail -4
+  for tau in 0.5 0.3; do
+    timeout 150 python3 -P -m mjx_hj.cli train --task "$task" --obs vl --latents "/tmp/lat_gt_$task" --pooling mean \
+      --filter general --distill-from "checkpoints/$task/single" --distill-expectile $tau --epochs 40 --grad-steps 1000 \
+      --batch-size 1024 --hidden-size 256 --depth 3 --storage-dtype float16 --out "$out/tau$tau" --quiet 2>&1 | tail -4
+  done
+  left=$(( 550 - ($(date +%s) - t0) ))
+  [ "$left" -lt 120 ] || timeout "$left" python3 -P -m mjx_hj.cli eval --task "$task" --obs vl --ckpt "$out/tau0.5/filter" \
+      --scenes 50 --batch-size 50 --selection sampling --out "$out/eval_tau0.5" 2>&1 | tail -4
+  tar czf "$OUT/student_$task.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp "student_$task" ;;
 bench)
   compile_cache
   b="bench learner --task safe_grab --num-envs 2048 --collect-steps 8 --grad-steps 128 --repeats 2 --json"
@@ -176,6 +197,6 @@ dataset_physics)
         --num-envs $lanes --cameras ) > "$OUT/physics_$lanes.log" 2>&1
     grep -v "^dataset build \[" "$OUT/physics_$lanes.log"; grep "^dataset build \[" "$OUT/physics_$lanes.log" | tail -2
   done ;;
-*) echo "unknown mode $mode: expected sweep, vl, distill, colours, bench, bench_sweep, dataset, dataset_card, dataset_parts, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
+*) echo "unknown mode $mode: expected sweep, vl, distill, colours, student, bench, bench_sweep, dataset, dataset_card, dataset_parts, dataset_split, dataset_turns or dataset_physics" >&2; exit 2 ;;
 esac
 ls -la "$OUT"
