@@ -3,6 +3,7 @@ composition's, its policy the most binding named filter's; a set of the wrong si
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import mjx_hj  # noqa: F401  (sets XLA flags before jax)
@@ -15,6 +16,7 @@ from mjx_hj import envs
 from mjx_hj.networks import mean_action
 from mjx_hj.safety_filter import from_trained, single_filter_observation
 from mjx_hj.train.distill import load_teacher, teacher_policy, teacher_q
+from mjx_hj.trained import TrainedFilter
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 
@@ -71,3 +73,14 @@ def test_a_general_teacher_is_unchanged_and_a_foreign_set_is_refused(setup):
     sb4 = envs.make("stack_blocks_4")
     with pytest.raises(ValueError, match="does not match"):
         load_teacher(CHECKPOINTS / "safe_wipe" / "single", sb4, "stack_blocks_4")
+
+
+def test_a_single_set_with_a_filter_per_slot_missing_is_refused(setup, tmp_path):
+    """Two filters for Safe Wipe's three constraint slots: composing them would leave a slot unguarded."""
+    env, teacher, _, _ = setup
+    spec = dataclasses.replace(teacher.spec, n_filters=2, params_sha256=None)
+    take = lambda x: x[:2]  # noqa: E731
+    TrainedFilter(jax.tree.map(take, teacher.actor_params), jax.tree.map(take, teacher.critic_params),
+                  spec).save(tmp_path / "two")
+    with pytest.raises(ValueError, match=r"has 2 filters; composing it for safe_wipe needs one per constraint slot \(3\)"):
+        load_teacher(tmp_path / "two", env, "safe_wipe")

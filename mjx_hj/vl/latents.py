@@ -334,7 +334,7 @@ class Behaviour:
 
     def segment(self, key, pool: Any = None, observer: Any = None, filter_observer: Any = None) -> dict[str, np.ndarray]:
         """Host rows ``[steps, N, ...]`` of the segment of ``key``. A VL behaviour also needs the
-        build's view ``pool``, its ``observer`` (the latents stored) and the filter's
+        build's view ``pool`` (None: an encoder that reads no views), its ``observer`` (the latents stored) and the filter's
         ``filter_observer`` (its z), and returns ``latents`` (one token Latents per step) and
         ``seconds`` (physics, render, encode) besides the rows."""
         import jax
@@ -348,7 +348,7 @@ class Behaviour:
         for t in range(self.steps):
             seconds["physics"] += time.perf_counter() - t0
             t0 = time.perf_counter()
-            views = pool.render(state) if observer.needs_views else None  # gt reads no views
+            views = None if pool is None else pool.render(state)
             seconds["render"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             tokens = observer.encode(views, np.asarray(state.obs))
@@ -700,11 +700,13 @@ def build_latents(
         meta["bytes_per_transition"]["this"] = meta["bytes_per_transition"][
             {"mean": "pooled", "modality": "modality"}.get(config.pooling, "tokens")]
         shards: list[ShardReport] = []
-        pool = ViewPool(env, cameras, *size, workers=workers, multisamples=config.multisamples)
+        # No view processes for an encoder that reads no views (gt): nothing is rendered then.
+        pool = ViewPool(env, cameras, *size, workers=workers, multisamples=config.multisamples) \
+            if observer.needs_views else None
         startup_s = time.perf_counter() - start
         if progress is not None:
             progress("start", {"startup_s": startup_s, "compile_s": compile_s,
-                               "views_start_s": pool.start_s, "shards": config.num_shards})
+                               "views_start_s": 0.0 if pool is None else pool.start_s, "shards": config.num_shards})
         try:
             for index in range(config.num_shards):
                 final = out / shard_name(index)
@@ -737,7 +739,8 @@ def build_latents(
             meta["shards"] += [s for i, s in recorded.items() if i not in listed]
             _finish_meta(meta, out)
         finally:
-            pool.close()
+            if pool is not None:
+                pool.close()
     return BuildReport(out, meta, shards, startup_s)
 
 
@@ -786,7 +789,7 @@ def _build_shard(config, observer, behaviour, pool, layout, index, final, progre
             t0 = time.perf_counter()
             state = types.SimpleNamespace(**{k: flat[k][first:last] for k in
                                              ("qpos", "qvel", "act", "mocap_pos", "mocap_quat", "time")})
-            views = pool.render(state) if observer.needs_views else None  # gt reads no views
+            views = None if pool is None else pool.render(state)
             seconds["render"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             stored = _stored_latents(config, observer, observer.encode(views, flat["obs"][first:last]))
