@@ -27,8 +27,9 @@
 #          scripts/gpu_ready_call.sh vl stack_blocks_3 modality` in 569 s (latents ~236 s, training
 #          32 s; cut in its evaluation, which the CPU ran: SR 0.50 / OC 0.90, shipped as
 #          checkpoints/stack_blocks_3/vl_single); session 30 (H100) the same for safe_grab in 565 s (latents
-#          ~160 s, training 23 s, evaluation 91 s: SR 0.00 / CR 0.40, not shipped); stack_blocks_4 and
-#          safe_wipe next;
+#          ~160 s, training 23 s, evaluation 91 s: SR 0.00 / CR 0.40, not shipped); session 31 (H100) safe_wipe with
+#          `--distill-from checkpoints/safe_wipe/single` in 567 s (latents 245 s, training 45 s; cut
+#          in its evaluation; CPU: wiped 0.37 / CR 0.28); stack_blocks_4 next;
 #   distill TASK TAUS: the VL pipeline of TASK (modality pooling) distilling checkpoints/TASK/general
 #          once per critic expectile in TAUS (comma-separated, e.g. 0.2,0.5: `--distill-expectile`,
 #          session 26) on one latent build (each training ~45 s), then the main evaluations in
@@ -46,13 +47,15 @@
 #          latents' three process start-ups, ~70 s each); on the CPU: OOD OC 0.10-0.22 against
 #          the shipped filter's 0.04-0.08, in distribution SR 0.34 / OC 0.86 (shipped 0.48 / 0.84);
 #   student [TASK]: issue 16's "General >= Single" lever at GPU scale: a General filter distilled
-#          from checkpoints/TASK/single (default safe_wipe) composed as the runtime filter composes it,
-#          on 524,288 gt latents (the GT observation: no views rendered since session 30), expectiles
-#          0.5 and 0.3, 40,000 gradient steps of 1024 each, then tau 0.5's main evaluation while the
-#          call lasts (the CPU evaluates the rest and the probes). Session 30 on the 2-core CPU
-#          (131,072 rows, 12,000 steps of 512): wiped 0.515 at CR 0.28 (mean teacher error 0.001,
-#          half the filter's threshold), tau 0.2 0.412 / 0.12 (RESULTS.md "A General filter distilled
-#          from the Single set"): does 4x the rows and 7x the steps close the margin's error?
+#          from checkpoints/TASK/single (default safe_wipe) composed as the runtime filter composes
+#          it, on 262,144 gt latents (the GT observation: no views rendered since session 30;
+#          session 31's 524,288 on 2048 lanes never finished compiling in 240 s on an H100),
+#          expectiles 0.5 and 0.3, 40,000 gradient steps of 1024 each, then tau 0.5's main
+#          evaluation while the call lasts (the CPU evaluates the rest and the probes). Session 30
+#          on the 2-core CPU (131,072 rows, 12,000 steps of 512): wiped 0.515 at CR 0.28 (mean
+#          teacher error 0.001, half the filter's threshold), tau 0.2 0.412 / 0.12 (RESULTS.md "A
+#          General filter distilled from the Single set"): do 2x the rows and 3x the steps close
+#          the margin's error?
 #   bench [256|512]: learner throughput (gradient steps/s of the update alone), 3 x 256 then 4 x 512 (or one),
 #          with the persistent compilation cache (issue 16). `bench learner` compiles three
 #          programs (the epoch, the update alone, collection alone) and a fourth with --sweep:
@@ -116,8 +119,10 @@ colours)
   tar czf "$OUT/colours_stack_blocks_3.tgz" --exclude=checkpoints --exclude=tensorboard -C /tmp vl_stack_blocks_3 ;;
 student)
   task=${2:-safe_wipe}; out=/tmp/student_$task; t0=$(date +%s)
-  ( time timeout 240 python3 -P -m mjx_hj.cli latents --task "$task" --encoder gt --pooling mean --transitions 524288 \
-      --num-envs 2048 --steps 64 --shard-size 131072 --exploration-noise-spread 1 --workers 0 --out "/tmp/lat_gt_$task" ) 2>&1 | tail -4
+  # 512 lanes and 32,768-row shards, the VL pipeline's proven shape: session 31's 2048 lanes x 64 steps
+  # compiled for over 230 s on an H100 ("Very slow compile", input_reduce_fusion) and wrote no shard.
+  ( time timeout 240 python3 -P -m mjx_hj.cli latents --task "$task" --encoder gt --pooling mean --transitions 262144 \
+      --num-envs 512 --steps 64 --shard-size 32768 --exploration-noise-spread 1 --workers 0 --out "/tmp/lat_gt_$task" ) 2>&1 | tail -4
   for tau in 0.5 0.3; do
     timeout 150 python3 -P -m mjx_hj.cli train --task "$task" --obs vl --latents "/tmp/lat_gt_$task" --pooling mean \
       --filter general --distill-from "checkpoints/$task/single" --distill-expectile $tau --epochs 40 --grad-steps 1000 \
