@@ -1,6 +1,6 @@
 """The ``mjx-hj`` command. Each room registers its own sub-commands:
 
-- ``mjx_hj.train.cli``: ``train``, ``sweep``, ``curves``, ``bench learner``;
+- ``mjx_hj.train.cli``: ``train``, ``sweep``, ``curves``, ``as-gt``, ``bench learner``;
 - ``mjx_hj.eval.cli``: ``eval``, ``report``, ``demo``, ``bench filter``;
 - ``mjx_hj.envs.cli``: ``bench env``, ``bench render``;
 - ``mjx_hj.vl.cli``: ``latents`` (latent datasets of camera views for VL filters);

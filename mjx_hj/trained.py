@@ -397,6 +397,26 @@ def load(path: str | os.PathLike, **expected: Any) -> TrainedFilter:
     return TrainedFilter(params["actor"], params["critic"], spec)
 
 
+def as_gt_filter(filt: TrainedFilter) -> TrainedFilter:
+    """A VL filter on the ``gt`` encoder with mean pooling, as the GT filter it is.
+
+    That encoder's one token is the env's GT observation, so the networks of such a filter (a
+    student distilled on ``gt`` latents, :mod:`mjx_hj.train.distill`) read exactly what a GT
+    filter's read, and the GT path (``eval --filter general``, warm starts, latent recoveries,
+    the demo) can take it. Refuses a GT filter and any other encoder or pooling, naming them.
+    """
+    vl = filt.spec.vl
+    if vl is None:
+        raise ValueError(f"this is already a {filt.spec.obs_mode} filter (no encoder to drop)")
+    if (vl.encoder, vl.pooling, vl.num_tokens) != ("gt", "mean", 1):
+        raise ValueError(
+            f"only a filter of the gt encoder with mean pooling over its one token reads the GT observation; "
+            f"this one has encoder {vl.encoder!r}, pooling {vl.pooling!r}, {vl.num_tokens} tokens"
+        )
+    return TrainedFilter(filt.actor_params, filt.critic_params,
+                         dataclasses.replace(filt.spec, obs_mode="gt", vl=None, params_sha256=None))
+
+
 def read_spec(path: str | os.PathLike) -> FilterSpec:
     """The :class:`FilterSpec` in ``path/spec.json``, after checking ``path`` is a complete
     filter directory (the errors of :func:`load`)."""

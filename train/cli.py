@@ -271,12 +271,27 @@ def run_curves(args: argparse.Namespace) -> int:
     return 0
 
 
+def run_as_gt(args: argparse.Namespace) -> int:
+    """``mjx-hj as-gt``: a gt-encoder VL filter saved as a GT filter (``trained.as_gt_filter``)."""
+    from mjx_hj import trained
+
+    converted = trained.as_gt_filter(trained.load(args.ckpt))
+    converted.save(args.out)
+    print(f"GT {converted.spec.kind} filter for {converted.spec.task} saved to {args.out}")
+    return 0
+
+
 def register(commands: argparse._SubParsersAction, bench: argparse._SubParsersAction) -> None:
     parser = commands.add_parser("curves", help="training curves of a run (history.jsonl) as a PNG and a summary")
     parser.add_argument("run", help="run directory of `mjx-hj train --out`, or its history.jsonl")
     parser.add_argument("--out", default=None, help="PNG path (default: RUN/training_curves.png)")
     parser.add_argument("--title", default=None)
     parser.set_defaults(func=run_curves)
+    parser = commands.add_parser("as-gt", help="a VL filter of the gt encoder (e.g. a student distilled on gt latents) "
+                                               "saved as the GT filter it is")
+    parser.add_argument("--ckpt", required=True, help="the VL filter directory (encoder gt, mean pooling)")
+    parser.add_argument("--out", required=True, help="where to write the GT filter")
+    parser.set_defaults(func=run_as_gt)
     for name, func, text in (
         ("train", run_train, "train a General filter or a set of Single filters with SAC-HJ"),
         ("sweep", run_sweep, "train K variants (schedules, seeds, scalars) in one program and compare"),
