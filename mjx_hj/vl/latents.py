@@ -334,9 +334,9 @@ class Behaviour:
 
     def segment(self, key, pool: Any = None, observer: Any = None, filter_observer: Any = None) -> dict[str, np.ndarray]:
         """Host rows ``[steps, N, ...]`` of the segment of ``key``. A VL behaviour also needs the
-        build's view ``pool`` (None: an encoder that reads no views), its ``observer`` (the latents stored) and the filter's
-        ``filter_observer`` (its z), and returns ``latents`` (one token Latents per step) and
-        ``seconds`` (physics, render, encode) besides the rows."""
+        build's view ``pool`` (None: an encoder that reads no views), its ``observer`` (the
+        latents stored) and the filter's ``filter_observer`` (its z), and returns ``latents`` (one
+        token Latents per step) and ``seconds`` (physics, render, encode) besides the rows."""
         import jax
 
         if not self.vl:
